@@ -25,6 +25,7 @@ Times in the output follow DESIGN.md: ``frame`` is the sub-frame event time in c
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,6 +91,10 @@ class CollisionParams:
     merge_frames: float = 2.0
     time_window: float = 1.0
     second_partner: bool = True
+    complete_partners: bool = True
+    probe_z: float = 1.5
+    complete_significance: float = 4.0
+    probe_ratio: float = 4.0
 
     def __post_init__(self) -> None:
         for name in ("wall_tol", "pair_wall_tol", "contact_tol", "time_tol", "momentum_tol", "merge_frames",
@@ -219,7 +224,112 @@ def _check_events(events: Table) -> None:
             raise ValueError(f"collisions: events column {c} must be finite")
 
 
-def classify_events(events: Table, experiment: Experiment, *, params: CollisionParams | None = None) -> Table:
+@dataclass(frozen=True)
+class TrackData:
+    """One track as the partner completion of `classify_events` reads it.
+
+    Attributes
+    ----------
+    frames : (n,) int ndarray
+        Every frame from the track's first to its last.
+    center : (n, 3) float ndarray
+        Fitted centre, m.
+    axis : (n, 3) float ndarray
+        Unit axis per frame.
+    observed : (n, 3) float ndarray
+        Measured centre, m (NaN on missing frames).
+    noise : (3,) float ndarray
+        Centre noise per axis, m.
+    knots : (K,) float ndarray
+        Kink times of the fitted centre, frames.
+    rodtype : int
+        1-based rod type.
+    """
+
+    frames: np.ndarray
+    center: np.ndarray
+    axis: np.ndarray
+    observed: np.ndarray
+    noise: np.ndarray
+    knots: np.ndarray
+    rodtype: int
+
+
+def probe_kink(tr: TrackData, t0: float, dv: np.ndarray, *, fps: float, half_width: float = 1.0,
+               window: float = 10.0, min_frames: int = 8) -> tuple[float, float, float]:
+    """Test a track for a kink of a given direction near a time: the velocity change a partner predicts.
+
+    The measured centres strictly between the track's knots next to t0 (at most `window` frames away) are
+    fitted by a line per axis plus s · dv · (t − τ)₊ (one amplitude s for the predicted velocity change dv),
+    in noise units, for τ on a grid of step 0.25 frame within t0 ± `half_width`; the τ of the largest z is
+    kept.
+
+    Parameters
+    ----------
+    tr : TrackData
+    t0 : float
+        Time of the partner's event, frames.
+    dv : (3,) float ndarray
+        Predicted velocity change of this track, m/s.
+    fps : float
+    half_width, window : float
+        Frames.
+    min_frames : int
+        Fewest measured frames in the window.
+
+    Returns
+    -------
+    z, s, tau : float
+        s over its standard error, the amplitude (1: the predicted velocity change), and the kink time;
+        (0, 0, t0) when the window holds too few frames.
+    """
+    ok = np.all(np.isfinite(tr.observed), axis=1)
+    left = max([k for k in tr.knots if k < t0], default=-np.inf)
+    right = min([k for k in tr.knots if k > t0], default=np.inf)
+    f = tr.frames.astype(np.float64)
+    sel = ok & (f > max(left, t0 - window)) & (f < min(right, t0 + window))
+    if sel.sum() < min_frames:
+        return 0.0, 0.0, float(t0)
+    ts = f[sel]
+    Y = tr.observed[sel] / tr.noise
+    g = np.asarray(dv, dtype=np.float64) / fps / tr.noise
+    gg = float(g @ g)
+    taus = np.arange(max(t0 - half_width, ts[2]), min(t0 + half_width, ts[-3]) + 1e-9, 0.25)
+    best = (0.0, 0.0, float(t0))
+    if gg <= 0:
+        return best
+    for tau in taus:
+        u = ts - tau
+        h = np.maximum(u, 0.0)
+        A = np.column_stack([np.ones_like(u), u])
+        G = A.T @ A
+        ht = h - A @ np.linalg.solve(G, A.T @ h)
+        hh = float(ht @ ht)
+        if hh <= 1e-12:
+            continue
+        sa = float(g @ (ht @ Y)) / (gg * hh)       # ht is orthogonal to the lines: Y needs no projection
+        z = sa * math.sqrt(gg * hh)
+        if z > best[0]:
+            best = (z, sa, float(tau))
+    return best
+
+
+def _track_grid(tracks: Mapping[int, TrackData]):
+    """Fitted centres and axes of all tracks on one frame grid (NaN outside a track)."""
+    ids = np.array(sorted(tracks), dtype=np.int64)
+    f0 = min(int(tracks[i].frames[0]) for i in ids)
+    f1 = max(int(tracks[i].frames[-1]) for i in ids)
+    C = np.full((len(ids), f1 - f0 + 2, 3), np.nan)
+    U = np.full_like(C, np.nan)
+    for r, i in enumerate(ids):
+        tr = tracks[int(i)]
+        C[r, tr.frames - f0] = tr.center
+        U[r, tr.frames - f0] = tr.axis
+    return ids, f0, C, U
+
+
+def classify_events(events: Table, experiment: Experiment, *, params: CollisionParams | None = None,
+                    tracks: Mapping[int, TrackData] | None = None) -> Table:
     """Turn candidate events into collisions: kind (particle / wall) and partner.
 
     Parameters
@@ -232,6 +342,10 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     experiment : Experiment
         Box, excitation, rod types, fps and cooling start.
     params : CollisionParams, optional
+    tracks : mapping of track id → TrackData, optional
+        The tracks (the same ids as the events); with them an event left without a partner looks for a rod at
+        contact without an event of its own whose measured centre shows the opposite velocity change
+        (`probe_kink`; `CollisionParams.probe_z`).
 
     Returns
     -------
@@ -260,6 +374,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     paired = np.zeros(n, bool)
 
     vel = np.asarray(ev["velocity"], dtype=np.float64) if "velocity" in ev else None
+    signif = np.asarray(ev["significance"], dtype=np.float64) if "significance" in ev else np.full(n, np.inf)
 
     # ---- particle pairs: simultaneous, at contact, momentum changes that cancel (vectorised over all pairs
     # of events of different rods within time_tol frames)
@@ -285,6 +400,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     dist = np.linalg.norm(c1 - c2, axis=1)
     touch = dist - (dia[ei] + dia[ej]) / 2 <= prm.contact_tol
     ei, ej, c1, c2, dist = ei[touch], ej[touch], c1[touch], c2[touch], dist[touch]
+    gap_ = dist - (dia[ei] + dia[ej]) / 2
     pi, pj = mass[ei, None] * dv[ei], mass[ej, None] * dv[ej]
     big = np.maximum(np.maximum(np.linalg.norm(pi, axis=1), np.linalg.norm(pj, axis=1)), 1e-300)
     res = np.linalg.norm(pi + pj, axis=1) / big
@@ -357,6 +473,34 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     kind[free[w != 0]] = KIND_WALL
     partner[free[w != 0]] = w[w != 0]
 
+    # ---- completion: an event still without a partner whose rod is pushed away from a rod at contact that
+    # has an event of its own within time_tol, already taken by a wall or by a third rod (one kink of that rod
+    # stands for both contacts): the contact is a collision of the two, and that kink gets a particle row
+    comp_i, comp_p = [], []
+    if prm.complete_partners and len(ei):
+        lone = np.zeros(n, bool)
+        lone[free[w == 0]] = True
+        dvn_ = np.maximum(np.linalg.norm(dv, axis=1), 1e-300)
+        best: dict[int, tuple[float, int]] = {}
+        for b_, a_, sgn in ((ei, ej, 1.0), (ej, ei, -1.0)):
+            # nrm points from ej to ei: sgn · nrm points from a_ to b_
+            away = sgn * np.sum(dv[b_] * nrm, axis=1) >= prm.push_cos * dvn_[b_]
+            taken = (kind[a_] == KIND_WALL) | (paired[a_] & (partner[a_] != part[b_]))
+            for q in np.flatnonzero(lone[b_] & away & taken & ~lone[a_] & (signif[b_] >= prm.complete_significance)):
+                b, a = int(b_[q]), int(a_[q])
+                if b not in best or gap_[q] < best[b][0]:
+                    best[b] = (float(gap_[q]), a)
+        for b, (_, a) in sorted(best.items()):
+            partner[b] = part[a]
+            paired[b] = True
+            comp_i.append(a)
+            comp_p.append(part[b])
+    probe_rows = _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg,
+                                 np.flatnonzero((kind == KIND_PARTICLE) & ~paired))
+    for b, a_id, tau in probe_rows:
+        partner[b] = a_id
+        paired[b] = True
+
     # ---- a rod hit by a tracked rod while it touches a wall: the wall event too (the velocity change is the
     # sum of both impulses, so only its sign along the wall normal is asked for)
     extra = np.zeros(0, np.int64)
@@ -365,6 +509,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         both = np.flatnonzero(paired)
         w2 = wall_hits(both, 90.0 - 1e-9, prm.pair_wall_tol)
         extra, extra_wall = both[w2 != 0], w2[w2 != 0]
+    second_i, second_p = second_i + comp_i, second_p + comp_p
     if second_i:
         extra = np.concatenate([extra, np.array(second_i, np.int64)])
         extra_wall = np.concatenate([extra_wall, np.array(second_p, np.int64)])
@@ -372,11 +517,12 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
                                      np.full(len(second_i), KIND_PARTICLE, np.int8)])
     else:
         extra_kind = np.full(len(extra), KIND_WALL, np.int8)
-    if len(extra):
-        part = np.concatenate([part, part[extra]])
-        frame = np.concatenate([frame, frame[extra]])
-        kind = np.concatenate([kind, extra_kind])
-        partner = np.concatenate([partner, extra_wall])
+    if len(extra) or probe_rows:
+        pr = np.array([(a_id, tau, part[b]) for b, a_id, tau in probe_rows], dtype=np.float64).reshape(-1, 3)
+        part = np.concatenate([part, part[extra], pr[:, 0].astype(np.int64)])
+        frame = np.concatenate([frame, frame[extra], pr[:, 1]])
+        kind = np.concatenate([kind, extra_kind, np.full(len(pr), KIND_PARTICLE, np.int8)])
+        partner = np.concatenate([partner, extra_wall, pr[:, 2].astype(np.int64)])
         o = np.lexsort((frame, part))
         part, frame, kind, partner = part[o], frame[o], kind[o], partner[o]
     n = len(part)
@@ -400,3 +546,57 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         "partner": partner[keep].astype(np.int32),
     }
     return Table(cols)
+
+
+def _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg, lone):
+    """Partner completion on the tracks: for each event in `lone` (particle, no partner), the rod at contact
+    (at the event time, fitted centre and axis) from which the event's rod is pushed away, that has no event
+    within time_tol, and whose measured centre shows a kink along −m Δv / m_rod with z ≥ probe_z and an
+    amplitude within [1/probe_ratio, probe_ratio] of the prediction (`probe_kink`; the best z per event).
+    Returns (event index, track id, kink time) per completed event.
+    """
+    if tracks is None or not len(tracks) or prm.probe_z <= 0 or not len(lone):
+        return []
+    ids, f0, C, U = _track_grid(tracks)
+    ev_frames = {int(p): np.sort(frame[part == p]) for p in np.unique(part)}
+    ell_t, dia_t, mass_t = _rod_properties(experiment, np.array([tracks[int(i)].rodtype for i in ids]))
+    hs_t = (ell_t - dia_t) / 2
+    out = []
+    for b in lone:
+        tb = frame[b]
+        x = tb - f0
+        i0 = int(math.floor(x))
+        if i0 < 0 or i0 + 1 >= C.shape[1]:
+            continue
+        al = x - i0
+        ca = (1 - al) * C[:, i0] + al * C[:, i0 + 1]
+        ua = (1 - al) * U[:, i0] + al * U[:, i0 + 1]
+        ok = np.all(np.isfinite(ca), axis=1) & np.all(np.isfinite(ua), axis=1) & (ids != part[b])
+        if not ok.any():
+            continue
+        r = np.flatnonzero(ok)
+        ua_ = ua[r] / np.linalg.norm(ua[r], axis=1, keepdims=True)
+        c1, c2 = closest_points(ca[r] - hs_t[r, None] * ua_, ca[r] + hs_t[r, None] * ua_,
+                                (cen[b] - half_seg[b] * ax[b])[None], (cen[b] + half_seg[b] * ax[b])[None])
+        d = np.linalg.norm(c1 - c2, axis=1)
+        gap = d - (dia_t[r] + dia[b]) / 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nab = np.where(d[:, None] > 0, (c2 - c1) / d[:, None], 0.0)      # from the track's rod to b's
+        dvb = float(np.linalg.norm(dv[b]))
+        away = nab @ dv[b] >= prm.push_cos * dvb
+        best = None
+        for q in np.flatnonzero((gap <= prm.contact_tol) & away):
+            a_id = int(ids[r[q]])
+            fa = ev_frames.get(a_id)
+            if fa is not None and len(fa) and np.min(np.abs(fa - tb)) <= prm.time_tol:
+                continue
+            tr = tracks[a_id]
+            if tb < tr.frames[0] + 2 or tb > tr.frames[-1] - 2:
+                continue
+            pred = -mass[b] * dv[b] / mass_t[r[q]]
+            z, s_, tau = probe_kink(tr, tb, pred, fps=experiment.fps)
+            if z >= prm.probe_z and 1 / prm.probe_ratio <= s_ <= prm.probe_ratio and (best is None or z > best[0]):
+                best = (z, a_id, tau)
+        if best is not None:
+            out.append((int(b), best[1], best[2]))
+    return out

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from tracker import store
-from tracker.collisions import CollisionParams, classify_events
+from tracker.collisions import CollisionParams, TrackData, classify_events
 from tracker.config import Experiment
 from tracker.progress import progress
 from tracker.store import Table
@@ -40,11 +40,15 @@ __all__ = [
     "FitParams",
     "TrackFit",
     "angular_velocity",
+    "assemble",
     "axis_noise",
+    "fit_batch",
     "fit_file",
     "fit_rods",
     "fit_track",
     "moving_average",
+    "track_data",
+    "tracks_of",
 ]
 
 
@@ -142,6 +146,9 @@ class TrackFit:
         Observed (sign-continuous, unsmoothed) axes, NaN on missing frames: the axis at an event. The
         smoothed `axis` lags a rod whose rotation changes at the collision (by 25–40° at wall hits on the
         DEM tests), which puts its end caps millimetres off.
+    center_raw : (n, 3) float ndarray, optional
+        Measured centres, NaN on missing frames (the partner completion of `classify_events` tests them for
+        a kink a partner predicts).
     """
 
     frames: np.ndarray
@@ -157,6 +164,7 @@ class TrackFit:
     omega_jumps: np.ndarray
     noise: np.ndarray
     axis_raw: np.ndarray | None = None
+    center_raw: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -294,7 +302,7 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
         axis = _fill_axis(u, obs)
         omega = np.zeros((n, 3))
         return TrackFit(all_frames, obs, center, velocity, axis, omega, np.zeros(0), empty3, np.zeros(0),
-                        np.zeros(0), empty3, np.full(3, np.nan), u)
+                        np.zeros(0), empty3, np.full(3, np.nan), u, c)
 
     # ---- centre: piecewise linear
     cfit = fit_trend(np.where(obs[:, None], c, 0.0), kink_cost=prm.kink_cost, mask=obs, order=2,
@@ -323,7 +331,7 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
         omega = wfit.values
         om_frames, om_jumps = wfit.knots + f0, wfit.jumps
     return TrackFit(all_frames, obs, center, velocity, axis, omega, kink_frames, kink_dv,
-                    cfit.significance, om_frames, om_jumps, cfit.noise, u)
+                    cfit.significance, om_frames, om_jumps, cfit.noise, u, c)
 
 
 def _line_fit(c: np.ndarray, obs: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -366,6 +374,7 @@ def _events_of(fit: TrackFit, particle: int, rodtype: int, prm: FitParams) -> di
             dvs.append(np.array([_dv_at(fit, f) for f in fo]))
     fr = np.concatenate(frames)
     dv = np.concatenate(dvs) if len(fr) else np.zeros((0, 3))
+    sig = np.concatenate([fit.kink_significance, np.zeros(len(fr) - len(fit.kink_frames))])
     t = fr - fit.frames[0]
     center = np.column_stack([np.interp(t, np.arange(len(fit.frames)), fit.center[:, a]) for a in range(3)])
     axis = _axis_at(fit, t, prm.event_axis_noise)
@@ -373,7 +382,8 @@ def _events_of(fit: TrackFit, particle: int, rodtype: int, prm: FitParams) -> di
     before = np.clip(np.ceil(t).astype(np.int64) - 1, 0, len(fit.frames) - 1)
     velocity = fit.velocity[before] if len(fr) else np.zeros((0, 3))
     return {"particle": np.full(len(fr), particle, np.int64), "frame": fr, "dv": dv, "center": center,
-            "axis": axis, "rodtype": np.full(len(fr), rodtype, np.int64), "velocity": velocity}
+            "axis": axis, "rodtype": np.full(len(fr), rodtype, np.int64), "velocity": velocity,
+            "significance": sig}
 
 
 def axis_noise(u: np.ndarray) -> float:
@@ -424,13 +434,33 @@ def _dv_at(fit: TrackFit, f: float) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------------
 # all tracks
 # --------------------------------------------------------------------------------------------------------
-def _fit_batch(batch: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]], fps: float,
-               prm: FitParams) -> list[tuple[int, int, TrackFit]]:
+def fit_batch(batch: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]], fps: float,
+              prm: FitParams) -> list[tuple[int, int, TrackFit]]:
+    """`fit_track` on each track of a batch (a picklable unit of work for a process pool or a cluster).
+
+    Parameters
+    ----------
+    batch : list of (particle, rodtype, frames, p1, p2)
+        Tracks as `tracks_of` gives them.
+    fps : float
+    prm : FitParams
+
+    Returns
+    -------
+    list of (particle, rodtype, TrackFit)
+    """
     return [(pid, rt, fit_track(fr, a, b, fps=fps, params=prm)) for pid, rt, fr, a, b in batch]
 
 
-def _tracks(rods: Table) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
-    """(particle, rodtype, frames, p1, p2) per track of the tracked rows, sorted by particle id."""
+def tracks_of(rods: Table) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
+    """The tracks of a tracked ``/rods`` table: (particle, rodtype, frames, p1, p2) per track (rows with
+    particle ≥ 0; the most frequent rod type), sorted by particle id.
+
+    Raises
+    ------
+    FitError
+        A column is missing, or a track has two rows in one frame.
+    """
     for col in ("frame", "particle", "rodtype", "p1", "p2"):
         if col not in rods:
             raise FitError(f"fit: /rods lacks column {col}")
@@ -482,7 +512,7 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     prm = params or FitParams()
     if not (isinstance(workers, int) and workers >= 1):
         raise FitError(f"fit: workers must be an integer >= 1, got {workers!r}")
-    tracks = _tracks(rods)
+    tracks = tracks_of(rods)
     fps = float(experiment.fps)
     results: list[tuple[int, int, TrackFit]] = []
     if tracks:
@@ -490,18 +520,32 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
         batches = [tracks[i::nb] for i in range(nb)]
         if workers == 1:
             for b in progress(batches, desc="fit", unit="batch", quiet=quiet):
-                results += _fit_batch(b, fps, prm)
+                results += fit_batch(b, fps, prm)
         else:
             _warm_up(prm)
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                futs = [pool.submit(_fit_batch, b, fps, prm) for b in batches]
+                futs = [pool.submit(fit_batch, b, fps, prm) for b in batches]
                 for f in progress(futs, desc="fit", unit="batch", quiet=quiet):
                     results += f.result()
         results.sort(key=lambda r: r[0])
-    fit_cols = _concat_fit(results)
-    events = _concat_events(results, prm)
-    coll = classify_events(events, experiment, params=collision_params)
-    return Table(fit_cols), coll
+    return assemble(results, experiment, params=prm, collision_params=collision_params)
+
+
+def track_data(results: Iterable[tuple[int, int, TrackFit]]) -> dict[int, TrackData]:
+    """The tracks as `tracker.collisions.classify_events` reads them for its partner completion (tracks with a
+    noise estimate and measured centres only).
+
+    Parameters
+    ----------
+    results : iterable of (particle, rodtype, TrackFit)
+
+    Returns
+    -------
+    dict
+        Track id → `tracker.collisions.TrackData`.
+    """
+    return {int(p): TrackData(f.frames, f.center, f.axis, f.center_raw, f.noise, f.kink_frames, int(rt))
+            for p, rt, f in results if f.center_raw is not None and np.all(np.isfinite(f.noise))}
 
 
 def _warm_up(prm: FitParams) -> None:
@@ -526,12 +570,36 @@ def _concat_fit(results: Iterable[tuple[int, int, TrackFit]]) -> dict[str, np.nd
     }
 
 
+def assemble(results: Iterable[tuple[int, int, TrackFit]], experiment: Experiment, *,
+             params: FitParams | None = None, collision_params: CollisionParams | None = None) -> tuple[Table, Table]:
+    """The ``/fit`` and ``/collisions`` tables of fitted tracks (the last step of `fit_rods`).
+
+    Parameters
+    ----------
+    results : iterable of (particle, rodtype, TrackFit)
+        In track order (sorted by particle id), e.g. from `fit_batch` on the batches of `track_batches`.
+    experiment : Experiment
+    params : FitParams, optional
+        The parameters the tracks were fitted with (which events a track gives).
+    collision_params : CollisionParams, optional
+
+    Returns
+    -------
+    fit, collisions : Table
+    """
+    prm = params or FitParams()
+    results = list(results)
+    coll = classify_events(_concat_events(results, prm), experiment, params=collision_params,
+                           tracks=track_data(results))
+    return Table(_concat_fit(results)), coll
+
+
 def _concat_events(results, prm: FitParams) -> Table:
     parts = [_events_of(f, p, rt, prm) for p, rt, f in results]
     if not parts:
         return Table({"particle": np.zeros(0, np.int64), "frame": np.zeros(0), "dv": np.zeros((0, 3)),
                       "center": np.zeros((0, 3)), "axis": np.zeros((0, 3)), "rodtype": np.zeros(0, np.int64),
-                      "velocity": np.zeros((0, 3))})
+                      "velocity": np.zeros((0, 3)), "significance": np.zeros(0)})
     return Table({k: np.concatenate([q[k] for q in parts]) for k in parts[0]})
 
 

@@ -228,6 +228,104 @@ def test_one_kink_hit_by_two_rods_gets_both_partners():
     assert out["kind"].tolist() == [KIND_PARTICLE] * 4
     assert sorted(out["partner"][:2].tolist()) == [2, 3]
     assert out["partner"][2:].tolist() == [1, 1]
-    off = classify_events(events(rows), static(), params=CollisionParams(second_partner=False))
+    off = classify_events(events(rows), static(), params=CollisionParams(second_partner=False,
+                                                                         complete_partners=False))
     assert off["particle"].tolist() == [1, 2, 3]
     assert off["partner"].tolist() == [2, 1, PARTNER_UNKNOWN]
+    # rod 3 is pushed away from rod 1 (along the contact normal), so the partner completion alone pairs it too
+    comp = classify_events(events(rows), static(), params=CollisionParams(second_partner=False))
+    assert comp["particle"].tolist() == out["particle"].tolist()
+    assert comp["partner"].tolist() == out["partner"].tolist()
+
+
+def _wall_and_lone(dv2):
+    """Rod 1 stands on the z− wall (lower cap 0.5 mm above it) and bounces off it (a wall event); rod 2, lying
+    against its side 4 mm higher (axes 1.1 mm apart), kinks with dv2 one frame later (no momentum balance: rod
+    1's kink is mostly the wall's)."""
+    zc = -HALF[2] + EXP.rod_types[0].length / 2 + 5e-4
+    return [(1, 200.0, [0.0, 0.0, 0.3], [0, 0, zc], [0, 0, 1], 1),
+            (2, 201.0, dv2, [0, 0.0011, zc + 0.004], [1, 0, 0], 1)]
+
+
+def test_partner_completion_of_a_wall_event():
+    """An event left without a partner, pushed away from a rod at contact whose kink is a wall hit, is a
+    collision of the two: the wall event's kink gets a particle row as well. Not when the event is not pushed
+    away from that rod, when it is weaker than `complete_significance` or with the completion off."""
+    up = [0.0, 0.03, 0.02]                   # rod 2 pushed away from rod 1 (+y) and up
+    out = classify_events(events(_wall_and_lone(up)), static(), params=CollisionParams(momentum_tol=0.1,
+                                                                                       push_cos=0.9))
+    rows = sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(), strict=True))
+    # push_cos 0.9: rod 2 is pushed away from rod 1 at cos 0.83 only, so the completion (which asks push_cos)
+    # does not pair them
+    assert rows == [(1, KIND_WALL, -5), (2, KIND_PARTICLE, PARTNER_UNKNOWN)]
+    out = classify_events(events(_wall_and_lone(up)), static(), params=CollisionParams(momentum_tol=0.1))
+    rows = sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(), strict=True))
+    assert rows == [(1, KIND_PARTICLE, 2), (1, KIND_WALL, -5), (2, KIND_PARTICLE, 1)]
+    np.testing.assert_allclose(sorted(out["frame"][out["particle"] == 1]), [200.0, 200.0])
+    down = [0.0, -0.03, 0.02]                # towards rod 1: not a push from it
+    out = classify_events(events(_wall_and_lone(down)), static())
+    assert sorted(zip(out["particle"].tolist(), out["partner"].tolist())) == [(1, -5), (2, PARTNER_UNKNOWN)]
+    ev = events(_wall_and_lone(up))
+    ev.columns["significance"] = np.array([40.0, 3.5])
+    for prm, paired in ((CollisionParams(momentum_tol=0.1), False),
+                        (CollisionParams(momentum_tol=0.1, complete_significance=3.0), True),
+                        (CollisionParams(momentum_tol=0.1, complete_partners=False), False)):
+        out = classify_events(ev, static(), params=prm)
+        assert (out["partner"][out["particle"] == 2].tolist() == [1]) is paired, prm
+
+
+def _track(n=40, kink=None, dv=(0.0, 0.0, 0.0), noise=1e-4, seed=0, center=(0.0, 0.0, 0.0), axis=(1, 0, 0)):
+    """A straight track at 0.05 m/s along x with an optional kink (velocity change dv, m/s) at frame `kink`,
+    Gaussian noise on the measured centres; the fitted centre is the noise-free one."""
+    from tracker.collisions import TrackData
+
+    f = np.arange(100, 100 + n)
+    t = (f - f[0]) / EXP.fps
+    c = np.asarray(center, float) + np.outer(t, [0.05, 0.0, 0.0])
+    if kink is not None:
+        c = c + np.outer(np.maximum(f - kink, 0) / EXP.fps, dv)
+    obs = c + np.random.default_rng(seed).normal(size=c.shape) * noise
+    return TrackData(f, c, np.tile(np.asarray(axis, float), (n, 1)), obs, np.full(3, noise), np.zeros(0), 1)
+
+
+def test_probe_kink_finds_the_predicted_velocity_change():
+    """A kink of 20 mm/s at frame 120.4 (0.2 mm per frame against 0.1 mm noise): z well above 3, the amplitude
+    near 1 and the time within half a frame; tracks without it give z ≥ 2 in at most 5 % of the seeds and
+    amplitudes below 1/4; the opposite kink no positive z; a window with too few frames (0, 0, t0)."""
+    from tracker.collisions import probe_kink
+
+    dv = np.array([0.0, 0.0, 0.02])
+    z, s, tau = probe_kink(_track(kink=120.4, dv=dv), 120.0, dv, fps=EXP.fps)
+    assert z > 5 and 0.7 < s < 1.3 and abs(tau - 120.4) <= 0.5
+    # no kink: z is the largest of ~9 correlated standard normals (clipped at 0); amplitudes are small
+    zs, ss = np.array([probe_kink(_track(seed=k), 120.0, dv, fps=EXP.fps)[:2] for k in range(100)]).T
+    assert np.median(zs) < 1.0 and np.mean(zs >= 2.0) <= 0.05 and np.mean(zs >= 1.5) <= 0.12
+    assert np.max(ss) < 0.25                 # below the smallest amplitude the completion accepts
+    z, s, _ = probe_kink(_track(kink=120.4, dv=-dv), 120.0, dv, fps=EXP.fps)
+    assert z <= 0 and s == 0.0           # the best z over the grid is kept; none is positive
+    assert probe_kink(_track(n=7), 104.0, dv, fps=EXP.fps) == (0.0, 0.0, 104.0)
+
+
+def test_partner_completion_from_the_tracks():
+    """Rod 2 kinks (momentum −m Δv given to rod 1, 1.1 mm below it) but rod 1's kink was too weak to be an
+    event: with the tracks, rod 1's measured centre shows the predicted kink and both get a particle row;
+    without the tracks, without the kink in rod 1's data, with rod 1 not at contact or with rod 2 moving towards
+    it, rod 2 stays alone."""
+    dv2 = np.array([0.0, 0.0, 0.02])
+    ev = events([(2, 120.0, dv2, [0.0, 0.0, 0.0011], [0, 1, 0], 1)])
+    rod1 = _track(kink=120.3, dv=-dv2, center=(-0.01, 0.0, 0.0))      # at frame 120 its centre is at x = 0
+    other = {2: _track(center=(-0.01, 0.0, 0.0011), axis=(0, 1, 0))}
+    out = classify_events(ev, static(), tracks={1: rod1, **other})
+    assert out["particle"].tolist() == [1, 2] and out["partner"].tolist() == [2, 1]
+    assert out["kind"].tolist() == [KIND_PARTICLE] * 2 and abs(out["frame"][0] - 120.3) <= 1.0
+    assert classify_events(ev, static())["partner"].tolist() == [PARTNER_UNKNOWN]
+    assert classify_events(ev, static(), params=CollisionParams(probe_z=0.0),
+                           tracks={1: rod1, **other})["partner"].tolist() == [PARTNER_UNKNOWN]
+    flat = _track(center=(-0.01, 0.0, 0.0))
+    assert classify_events(ev, static(), tracks={1: flat, **other})["partner"].tolist() == [PARTNER_UNKNOWN]
+    far = _track(kink=120.3, dv=-dv2, center=(-0.01, 0.0, -0.004))
+    assert classify_events(ev, static(), tracks={1: far, **other})["partner"].tolist() == [PARTNER_UNKNOWN]
+    # momentum balanced, but rod 2 moves towards rod 1: not a push from it
+    toward = events([(2, 120.0, -dv2, [0.0, 0.0, 0.0011], [0, 1, 0], 1)])
+    rod1_up = _track(kink=120.3, dv=dv2, center=(-0.01, 0.0, 0.0))
+    assert classify_events(toward, static(), tracks={1: rod1_up, **other})["partner"].tolist() == [PARTNER_UNKNOWN]

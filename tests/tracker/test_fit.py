@@ -231,6 +231,33 @@ def test_workers_give_identical_tables():
         np.testing.assert_array_equal(c1[col], c2[col])
 
 
+def test_batch_api_gives_the_tables_of_fit_rods():
+    """tracks_of → fit_batch on any split of the tracks → assemble is fit_rods (what the pipeline's cluster fit
+    does); track_data carries the measured centres (NaN on missing frames) for the partner completion."""
+    rods = rods_table(n_rods=5, seed=3)
+    rods = rods.select(np.arange(len(rods)) % 17 != 5)                 # a few missing frames
+    tracks = fit_mod.tracks_of(rods)
+    assert [t[0] for t in tracks] == [0, 1, 2, 3, 4] and [t[1] for t in tracks] == [1, 2, 1, 2, 1]
+    prm = FitParams()
+    results = fit_mod.fit_batch(tracks[3:], FPS, prm) + fit_mod.fit_batch(tracks[:3], FPS, prm)
+    results.sort(key=lambda r: r[0])
+    fit, coll = fit_mod.assemble(results, mixture(), params=prm)
+    f0, c0 = fit_rods(rods, mixture(), params=prm)
+    for a, b in ((fit, f0), (coll, c0)):
+        assert list(a.columns) == list(b.columns)
+        for col in a.columns:
+            np.testing.assert_array_equal(a[col], b[col])
+    td = fit_mod.track_data(results)
+    assert sorted(td) == [0, 1, 2, 3, 4]
+    _, _, fr, p1, p2 = tracks[2]
+    d = td[2]
+    np.testing.assert_array_equal(d.frames, np.arange(fr[0], fr[-1] + 1))
+    seen = np.isin(d.frames, fr)
+    assert not seen.all() and np.all(np.isnan(d.observed[~seen]))
+    np.testing.assert_allclose(d.observed[seen], (p1 + p2) / 2)
+    assert d.rodtype == 1 and np.array_equal(d.knots, results[2][2].kink_frames)
+
+
 def test_untracked_rows_are_ignored_and_untracked_files_refused(tmp_path):
     rods = rods_table(n_rods=2)
     rods.columns["particle"][:10] = -1

@@ -628,25 +628,22 @@ def _fit_on_cluster(run: _Run, params, cprm) -> dict:
     import numpy as np
 
     from tracker import fit as fitmod
-    from tracker.collisions import classify_events
-    from tracker.store import Table
 
     exp = store.read_experiment(run.out)
     rods = store.read_table(run.out, "rods", columns=["frame", "particle", "rodtype", "p1", "p2"])
     if not np.any(np.asarray(rods["particle"]) >= 0):
         raise fitmod.FitError(f"{run.out}: /rods has no tracked rows (particle >= 0); run `rodtrack track` first")
     # the per-track steps of tracker.fit.fit_rods, with the batches sent to the cluster
-    tracks = fitmod._tracks(rods)
+    tracks = fitmod.tracks_of(rods)
     results = []
     if tracks:
         nb = max(1, min(len(tracks), 4 * _n_workers(run.client, run.workers)))
         batches = [tracks[i::nb] for i in range(nb)]
-        futures = run.client.map(fitmod._fit_batch, batches, fps=float(exp.fps), prm=params, pure=False)
+        futures = run.client.map(fitmod.fit_batch, batches, fps=float(exp.fps), prm=params, pure=False)
         for part in run.client.gather(futures):
             results += part
         results.sort(key=lambda r: r[0])
-    fit = Table(fitmod._concat_fit(results))
-    coll = classify_events(fitmod._concat_events(results, params), exp, params=cprm)
+    fit, coll = fitmod.assemble(results, exp, params=params, collision_params=cprm)
     attrs = {"stage": "fit", **{f"fit_{k}": v for k, v in asdict(params).items()},
              **{f"collision_{k}": v for k, v in asdict(cprm).items()}}
     fit.attrs.update(attrs)
