@@ -71,8 +71,8 @@ def _impl(module: str, name: str) -> Callable[..., Any]:
 # The wrappers below have the signatures of the implementations (tests/detect/test_keypoint_lazy.py checks
 # that they agree), so that `help()` and editors show the real options without importing torch.
 def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os.PathLike | Any | None = None,
-                         device: str | Any | None = None, threshold: float = 0.3, end_threshold: float = 0.3,
-                         snap_radius: float = 6.0, expected: int | None = None,
+                         device: str | Any | None = None, threshold: float = 0.3, end_threshold: float = 0.2,
+                         snap_radius: float = 12.0, refine: bool = True, expected: int | None = None,
                          include_untracked: bool = False) -> Table:
     """Detect the rods of one BGR frame with the keypoint model; see `detect.keypoint.infer`.
 
@@ -81,20 +81,20 @@ def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os
     """
     return _impl("infer", "detect_rods_keypoint")(
         image, palette=palette, model=model, device=device, threshold=threshold, end_threshold=end_threshold,
-        snap_radius=snap_radius, expected=expected, include_untracked=include_untracked)
+        snap_radius=snap_radius, refine=refine, expected=expected, include_untracked=include_untracked)
 
 
 def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                            model: str | os.PathLike | Any | None = None, device: str | Any | None = None,
-                           batch_size: int = 4, threshold: float = 0.3, end_threshold: float = 0.3,
-                           snap_radius: float = 6.0, expected: int | None = None,
+                           batch_size: int = 4, threshold: float = 0.3, end_threshold: float = 0.2,
+                           snap_radius: float = 12.0, refine: bool = True, expected: int | None = None,
                            include_untracked: bool = False) -> list[Table]:
     """Detect the rods of many frames in batches (device auto: cuda when available); see
     `detect.keypoint.infer.detect_frames_keypoint`. Returns one table per frame.
     """
     return _impl("infer", "detect_frames_keypoint")(
         images, palette=palette, model=model, device=device, batch_size=batch_size, threshold=threshold,
-        end_threshold=end_threshold, snap_radius=snap_radius, expected=expected,
+        end_threshold=end_threshold, snap_radius=snap_radius, refine=refine, expected=expected,
         include_untracked=include_untracked)
 
 

@@ -44,7 +44,7 @@ def _to_px(cell: torch.Tensor) -> torch.Tensor:
 
 
 def decode_maps(out: torch.Tensor, n_classes: int, *, groups: list[int] | None = None, threshold: float = 0.3,
-                end_threshold: float = 0.3, snap_radius: float = 6.0, classes: list[int] | None = None,
+                end_threshold: float = 0.2, snap_radius: float = 12.0, classes: list[int] | None = None,
                 max_rods: int = 2000, duplicate_px: float = 3.0) -> list[dict[str, np.ndarray]]:
     """Rods from raw network outputs.
 

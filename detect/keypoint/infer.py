@@ -4,6 +4,8 @@ The network runs with batch norm and the input normalisation folded into its con
 memory layout on the CPU (oneDNN's fastest path) and in half precision on a GPU; frames of a batch that
 differ in size are run in groups of equal size. H and W are padded (edge pixels repeated) to multiples of
 32 and the maps cropped back. The device is chosen automatically: cuda when available, else the CPU.
+After decoding (`detect.keypoint.decode`), each rod's ends move across the rod onto the centre line the
+image shows (`detect.keypoint.refine`, ``refine=True``).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from detect.frames import check_image  # noqa: E402
 from detect.keypoint.decode import decode_maps  # noqa: E402
 from detect.keypoint.io import KeypointModel, load_model  # noqa: E402
 from detect.keypoint.model import MULTIPLE, STRIDE, RodNet, fuse_batchnorm  # noqa: E402
+from detect.keypoint.refine import refine_axis  # noqa: E402
 from tracker.config import Palette  # noqa: E402
 from tracker.store import Table  # noqa: E402
 
@@ -147,8 +150,8 @@ def run_network(images: np.ndarray, *, model: str | os.PathLike | KeypointModel 
 def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                            model: str | os.PathLike | KeypointModel | None = None,
                            device: str | torch.device | None = None, batch_size: int = 4, threshold: float = 0.3,
-                           end_threshold: float = 0.3, snap_radius: float = 6.0, expected: int | None = None,
-                           include_untracked: bool = False) -> list[Table]:
+                           end_threshold: float = 0.2, snap_radius: float = 12.0, refine: bool = True,
+                           expected: int | None = None, include_untracked: bool = False) -> list[Table]:
     """Detect the rods of many frames with the keypoint model, in batches.
 
     Parameters
@@ -166,6 +169,9 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
         Frames per network run.
     threshold, end_threshold, snap_radius
         Decoding (`detect.keypoint.decode.decode_maps`).
+    refine : bool
+        Move each rod's ends across the rod onto the centre line the image shows
+        (`detect.keypoint.refine.refine_axis`).
     expected : int, optional
         Keep the N best rods per colour.
     include_untracked : bool
@@ -200,7 +206,9 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
             maps = engine.maps(np.stack([im for _, im in group]))
             rods = decode_maps(maps, len(km.classes), groups=km.net.groups, threshold=threshold,
                                end_threshold=end_threshold, snap_radius=snap_radius, classes=wanted)
-            for (k, _), r in zip(group, rods, strict=True):
+            for (k, im), r in zip(group, rods, strict=True):
+                if refine and len(r["cls"]):
+                    r["p1"], r["p2"], _ = refine_axis(im, r["p1"], r["p2"], r["width"])
                 results[k] = _table(r, to_pal, expected)
         pending.clear()
 
@@ -217,8 +225,8 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
 
 def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os.PathLike | KeypointModel | None = None,
                          device: str | torch.device | None = None, threshold: float = 0.3,
-                         end_threshold: float = 0.3, snap_radius: float = 6.0, expected: int | None = None,
-                         include_untracked: bool = False) -> Table:
+                         end_threshold: float = 0.2, snap_radius: float = 12.0, refine: bool = True,
+                         expected: int | None = None, include_untracked: bool = False) -> Table:
     """Detect the rods of one frame with the keypoint model (`detect_frames_keypoint` for one image).
 
     Returns
@@ -228,4 +236,5 @@ def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os
     """
     return detect_frames_keypoint([check_image(image, "image")], palette=palette, model=model, device=device,
                                   batch_size=1, threshold=threshold, end_threshold=end_threshold,
-                                  snap_radius=snap_radius, expected=expected, include_untracked=include_untracked)[0]
+                                  snap_radius=snap_radius, refine=refine, expected=expected,
+                                  include_untracked=include_untracked)[0]

@@ -43,6 +43,9 @@ FLOOR_RECALL = 0.55
 FLOOR_PRECISION = 0.5
 CEIL_ERR_MEDIAN = 2.1  # px
 FLOOR_BLACK_RECALL = 0.72
+#: What the decoding defaults gained on these frames (docs/keypoint.md), less a margin.
+GAIN_RECALL = 0.03
+GAIN_ERR_MEDIAN = 0.15  # px
 
 
 def _metrics(heldout):
@@ -67,6 +70,26 @@ def test_issue_targets_on_held_out_frames(heldout):
     metrics = _metrics(heldout)
     assert metrics.recall >= 0.97, metrics
     assert metrics.err_median <= 1.0, metrics
+
+
+def test_wider_snapping_and_the_image_refinement_pay(heldout):
+    # the decoding defaults (ends snapped within 12 px to end-heatmap peaks >= 0.2, the centre line refined
+    # on the image) against the earlier ones (6 px, 0.3, no refinement) and against no refinement alone
+    exp, frames, dets = heldout
+    images = [f.image for f in frames]
+    old = detect_frames_keypoint(images, palette=exp.palette, device="cpu", snap_radius=6.0, end_threshold=0.3,
+                                 refine=False)
+    unrefined = detect_frames_keypoint(images, palette=exp.palette, device="cpu", refine=False)
+    new, m_old, m_unref = (detection_metrics(truth_table(frames), detections_table(d), tracked=exp.palette.tracked)
+                           for d in (dets, old, unrefined))
+    assert new.recall >= m_old.recall + GAIN_RECALL, (new, m_old)
+    assert new.err_median <= m_unref.err_median - GAIN_ERR_MEDIAN, (new, m_unref)
+    # the refinement moves ends across the rods only: the rods' lengths are the network's
+    for a, b in zip(dets, unrefined, strict=True):
+        assert len(a) == len(b)
+        la = np.hypot(a["x2"] - a["x1"], a["y2"] - a["y1"])
+        lb = np.hypot(b["x2"] - b["x1"], b["y2"] - b["y1"])
+        assert np.all(la >= lb - 1e-3) and np.median(la - lb) < 0.05
 
 
 def test_black_rods_are_their_own_class(heldout):

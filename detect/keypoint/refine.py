@@ -1,0 +1,179 @@
+"""Refining the keypoint detector's rods on the image: the centre line from profiles across the rod.
+
+The network's ends scatter by a pixel or two across the rod (its axis angle is regressed at a stride-4
+cell); the image pins the centre line down. For each rod (numpy, all rods of a frame at once):
+
+1. **Colours**: the rod's colour is the median of the image along the middle 60 % of its axis, the
+   background's the frame's local background (`local_background`: the frame shrunk 8 × and median
+   filtered, so that the thin rods vanish from it) at the rod's centre. A rod whose colour is less than
+   `min_contrast` (0–255 units) from the background is left alone.
+2. **Profiles**: at `stations` points along the rod (20 % … 80 % of its length) the share f of the rod colour
+   in the image (the projection of each colour on the line from the background to the rod colour, clipped
+   to [0, 1]) across the rod, ± (w/2 + 4) px; its centroid is the rod's centre line there. A profile counts
+   only when it is clean: f below 0.25 at both ends (no other object beside the rod), above 0.5 in its
+   middle (the rod is there), its area sum(f) ds between 0.5 and 1.6 widths.
+3. **Line**: the offsets of the clean profiles (at least 2) are fitted by a straight line along the rod
+   (least squares, then once more without the profiles more than max(0.75 px, 2.5 × the median residual)
+   off; 2 profiles: their mean offset); each end moves across the rod by the line's offset there, unless
+   that exceeds w/2 + 2 px. The positions along the axis (the rod's length) are left as the network gives
+   them: on rendered frames the half-rise point of the colour along the axis lies up to several px past the
+   true end for the dark rods (their shadow continues their colour), more than the network's error there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["local_background", "refine_axis"]
+
+#: Shrink factor of `local_background`.
+BG_FACTOR = 8
+
+
+def local_background(image: np.ndarray, *, factor: int = BG_FACTOR, ksize: int = 9) -> np.ndarray:
+    """The frame's background without its rods: (H/factor, W/factor, 3) float32, the frame shrunk by area
+    averaging and median filtered (`ksize` × `ksize`).
+    """
+    import cv2
+
+    h, w = image.shape[:2]
+    small = cv2.resize(np.ascontiguousarray(image), (max(1, w // factor), max(1, h // factor)),
+                       interpolation=cv2.INTER_AREA)
+    return cv2.medianBlur(small, ksize).astype(np.float32)
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples (..., 3) of a (H, W, 3) image at (x, y) px (pixel centres at integers), and
+    whether each point lies inside the image (outside points get the nearest edge's value).
+    """
+    h, w = img.shape[:2]
+    inside = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    xc = np.clip(np.nan_to_num(x), 0, w - 1)
+    yc = np.clip(np.nan_to_num(y), 0, h - 1)
+    x0 = np.minimum(xc.astype(np.int64), max(w - 2, 0))
+    y0 = np.minimum(yc.astype(np.int64), max(h - 2, 0))
+    x1 = np.minimum(x0 + 1, w - 1)
+    y1 = np.minimum(y0 + 1, h - 1)
+    fx = (xc - x0)[..., None]
+    fy = (yc - y0)[..., None]
+    v = ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x1]
+         + (1 - fx) * fy * img[y1, x0] + fx * fy * img[y1, x1])
+    return v, inside
+
+
+def _line_fit(t: np.ndarray, o: np.ndarray, wgt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, o ≈ a + b t over the points with wgt 1 (a mean where fewer than 3 points): a, b."""
+    n = wgt.sum(1)
+    st = (wgt * t).sum(1)
+    so = (wgt * o).sum(1)
+    stt = (wgt * t * t).sum(1)
+    sto = (wgt * t * o).sum(1)
+    den = n * stt - st * st
+    line = (n >= 3) & (den > 1e-9)
+    b = np.where(line, (n * sto - st * so) / np.where(line, den, 1.0), 0.0)
+    a = np.where(n > 0, (so - b * st) / np.maximum(n, 1), 0.0)
+    return a, b
+
+
+def refine_axis(image: np.ndarray, p1: np.ndarray, p2: np.ndarray, width: np.ndarray, *, stations: int = 7,
+                min_contrast: float = 10.0, margin: float = 6.0, background: np.ndarray | None = None,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Move the rods' ends across the rod onto the centre line the image shows (module docstring).
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 ndarray
+        The frame (BGR).
+    p1, p2 : (M, 2) float ndarray
+        Ends, px.
+    width : (M,) float ndarray
+        Apparent widths, px (the network's; clipped to 3–20 px, NaN: 6 px).
+    stations : int
+        Profiles across each rod.
+    min_contrast : float
+        Least distance between the rod's colour and the background's, 0–255 units.
+    background : ndarray, optional
+        `local_background(image)`, when the caller has it.
+
+    Returns
+    -------
+    p1, p2 : (M, 2) float64 ndarray
+        The refined ends (new arrays).
+    moved : (M,) bool ndarray
+        The rods that moved.
+    """
+    p1 = np.array(p1, dtype=np.float64)
+    p2 = np.array(p2, dtype=np.float64)
+    if p1.ndim != 2 or p1.shape[1:] != (2,) or p2.shape != p1.shape:
+        raise ValueError(f"p1, p2: must both be (M, 2), got {p1.shape} and {p2.shape}")
+    width = np.asarray(width, dtype=np.float64)
+    if width.shape != (len(p1),):
+        raise ValueError(f"width: must be ({len(p1)},), got {width.shape}")
+    m = len(p1)
+    moved = np.zeros(m, bool)
+    if m == 0:
+        return p1, p2, moved
+    if stations < 2:
+        raise ValueError(f"stations: must be >= 2, got {stations!r}")
+    img = image.astype(np.float32)
+    bgi = local_background(image) if background is None else background
+    factor = image.shape[1] / bgi.shape[1], image.shape[0] / bgi.shape[0]
+
+    def bg_at(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return _bilinear(bgi, (x + 0.5) / factor[0] - 0.5, (y + 0.5) / factor[1] - 0.5)[0]
+
+    seg = p2 - p1
+    length = np.linalg.norm(seg, axis=1)
+    u = seg / np.maximum(length, 1e-9)[:, None]
+    nrm = np.stack([-u[:, 1], u[:, 0]], 1)
+    w = np.clip(np.nan_to_num(width, nan=6.0), 3.0, 20.0)
+    # 1. colours
+    fr = np.linspace(0.2, 0.8, 13)
+    pts = p1[:, None] + fr[None, :, None] * seg[:, None]
+    col, inside = _bilinear(img, pts[..., 0], pts[..., 1])
+    col = np.where(inside[..., None], col, np.nan)
+    with np.errstate(all="ignore"):
+        rodc = np.nanmedian(col, axis=1) if inside.any() else np.full((m, 3), np.nan)
+    cen = (p1 + p2) / 2
+    d = rodc - bg_at(cen[:, 0], cen[:, 1])
+    dd = (d * d).sum(1)
+    ok = (length >= 8.0) & np.isfinite(dd) & (dd >= min_contrast ** 2)
+    if not ok.any():
+        return p1, p2, moved
+    d = np.where(ok[:, None], d, 0.0)
+    dd = np.where(ok, dd, 1.0)
+    # 2. profiles across the rod
+    st = np.linspace(0.2, 0.8, stations)
+    half = w / 2 + margin
+    s = np.linspace(-1.0, 1.0, 33)
+    k_mid = slice(14, 19)  # |s| <= 0.125
+    centre_pts = p1[:, None] + st[None, :, None] * seg[:, None]  # (M, S, 2)
+    q = centre_pts[:, :, None] + (s[None, None, :, None] * half[:, None, None, None]) * nrm[:, None, None]
+    c, inside = _bilinear(img, q[..., 0], q[..., 1])
+    f = np.clip(((c - bg_at(q[..., 0], q[..., 1])) * d[:, None, None]).sum(-1) / dd[:, None, None], 0.0, 1.0)
+    ds = (2 * half / (len(s) - 1))[:, None]
+    fsum = f.sum(-1)
+    area = fsum * ds
+    off = (f * s[None, None] * half[:, None, None]).sum(-1) / np.maximum(fsum, 1e-9)
+    clean = (inside.all(-1) & (f[..., :3].max(-1) < 0.25) & (f[..., -3:].max(-1) < 0.25)
+             & (f[..., k_mid].min(-1) > 0.5) & (area > 0.5 * w[:, None]) & (area < 1.6 * w[:, None]))
+    clean &= ok[:, None]
+    # 3. the centre line: a robust straight-line fit of the offsets along the rod
+    t = st[None] * length[:, None]
+    wgt = clean.astype(np.float64)
+    a, b = _line_fit(t, off, wgt)
+    res = np.abs(off - (a[:, None] + b[:, None] * t))
+    med = np.array([np.median(r[k]) if k.any() else 0.0 for r, k in zip(res, clean, strict=True)])
+    good = clean & (res < np.maximum(0.75, 2.5 * med)[:, None])
+    again = (good.sum(1) >= 2) & (good.sum(1) < clean.sum(1))
+    if again.any():
+        a2, b2 = _line_fit(t, off, good.astype(np.float64))
+        a = np.where(again, a2, a)
+        b = np.where(again, b2, b)
+    o1 = a
+    o2 = a + b * length
+    move = (clean.sum(1) >= 2) & (np.maximum(np.abs(o1), np.abs(o2)) <= w / 2 + 2.0)
+    p1[move] += o1[move, None] * nrm[move]
+    p2[move] += o2[move, None] * nrm[move]
+    moved[move] = True
+    return p1, p2, moved
