@@ -155,6 +155,224 @@ def label_components(labels, active, min_area, by_label):
 
 
 @njit(cache=True, nogil=True)
+def gather_components(ids, n, labels, min_area):
+    """Pixel lists of the components of an (H, W) int32 label image `ids` (0 = none, 1 .. n - 1 components,
+    as ``cv2.connectedComponents`` gives them), in the layout of `label_components`: components numbered
+    by their first pixel in raster order (whatever order `ids` numbers them in), pixels in raster order,
+    components with fewer than `min_area` pixels dropped.
+
+    Returns
+    -------
+    comp_label, start, xs, ys
+        As `label_components` (comp_label: the `labels` value of each component's last pixel).
+    comp_id : (K,) int32
+        The component's number in `ids`.
+    boxes : (K, 4) int32
+        x0, y0, x1, y1: the component's pixel bounding box (inclusive).
+    """
+    h, w = ids.shape
+    # one pass over the frame lists the foreground pixels in raster order; the rest works on that list
+    px = np.empty(h * w, np.int32)
+    py = np.empty(h * w, np.int32)
+    pid = np.empty(h * w, np.int32)
+    count = np.zeros(n, np.int64)
+    rank = np.full(n, -1, np.int64)
+    nseen = 0
+    npix = 0
+    for y in range(h):
+        for x in range(w):
+            i = ids[y, x]
+            if i > 0:
+                px[npix] = x
+                py[npix] = y
+                pid[npix] = i
+                npix += 1
+                if rank[i] < 0:
+                    rank[i] = nseen
+                    nseen += 1
+                count[i] += 1
+    by_rank = np.empty(nseen, np.int64)
+    for i in range(n):
+        if rank[i] >= 0:
+            by_rank[rank[i]] = i
+    final = np.full(n, -1, np.int64)
+    k = 0
+    for r in range(nseen):
+        i = by_rank[r]
+        if count[i] >= min_area:
+            final[i] = k
+            k += 1
+    start = np.zeros(k + 1, np.int64)
+    comp_id = np.empty(k, np.int32)
+    for i in range(n):
+        if final[i] >= 0:
+            start[final[i] + 1] = count[i]
+            comp_id[final[i]] = i
+    for i in range(k):
+        start[i + 1] += start[i]
+    pos = start[:-1].copy()
+    xs = np.empty(start[k], np.int32)
+    ys = np.empty(start[k], np.int32)
+    comp_label = np.zeros(k, np.uint8)
+    boxes = np.empty((k, 4), np.int32)
+    boxes[:, 0] = w
+    boxes[:, 1] = h
+    boxes[:, 2] = -1
+    boxes[:, 3] = -1
+    for j in range(npix):
+        f = final[pid[j]]
+        if f >= 0:
+            x = px[j]
+            y = py[j]
+            p = pos[f]
+            xs[p] = x
+            ys[p] = y
+            pos[f] = p + 1
+            comp_label[f] = labels[y, x]
+            if x < boxes[f, 0]:
+                boxes[f, 0] = x
+            if x > boxes[f, 2]:
+                boxes[f, 2] = x
+            if y < boxes[f, 1]:
+                boxes[f, 1] = y
+            boxes[f, 3] = y
+    return comp_label, start, xs, ys, comp_id, boxes
+
+
+#: Steps of the 5 × 5 chamfer distance (OpenCV's DIST_L2, mask 5): along a row or column, diagonal, knight's.
+CHAMFER = (1.0, 1.4, 2.1969)
+
+
+@njit(cache=True, nogil=True)
+def chamfer_distance(mask, out):
+    """Distance (px) of every pixel of `mask` (H, W) to the nearest zero pixel in the 5 × 5 chamfer metric,
+    as ``cv2.distanceTransform(mask, cv2.DIST_L2, 5)`` computes it (two passes, float32 sums; pixels
+    outside the image are not zeros); into `out` (H, W) float32.
+    """
+    h, w = mask.shape
+    a = np.float32(CHAMFER[0])
+    b = np.float32(CHAMFER[1])
+    c = np.float32(CHAMFER[2])
+    big = np.float32(1e30)
+    t = np.full((h + 4, w + 4), big, np.float32)
+    for y in range(h):
+        i = y + 2
+        for x in range(w):
+            j = x + 2
+            if mask[y, x] == 0:
+                t[i, j] = 0.0
+                continue
+            t0 = t[i - 2, j - 1] + c
+            t0 = min(t0, t[i - 2, j + 1] + c)
+            t0 = min(t0, t[i - 1, j - 2] + c)
+            t0 = min(t0, t[i - 1, j - 1] + b)
+            t0 = min(t0, t[i - 1, j] + a)
+            t0 = min(t0, t[i - 1, j + 1] + b)
+            t0 = min(t0, t[i - 1, j + 2] + c)
+            t0 = min(t0, t[i, j - 1] + a)
+            t[i, j] = min(t0, big)
+    for y in range(h - 1, -1, -1):
+        i = y + 2
+        for x in range(w - 1, -1, -1):
+            j = x + 2
+            t0 = t[i, j]
+            if t0 > a:
+                t0 = min(t0, t[i + 2, j + 1] + c)
+                t0 = min(t0, t[i + 2, j - 1] + c)
+                t0 = min(t0, t[i + 1, j + 2] + c)
+                t0 = min(t0, t[i + 1, j + 1] + b)
+                t0 = min(t0, t[i + 1, j] + a)
+                t0 = min(t0, t[i + 1, j - 1] + b)
+                t0 = min(t0, t[i + 1, j - 2] + c)
+                t0 = min(t0, t[i, j + 1] + a)
+                t[i, j] = t0
+            out[y, x] = t0
+
+
+@njit(cache=True, nogil=True)
+def class_ridge(labels, ids, start, xs, ys, comp_id, boxes, lbl, floor):
+    """The ridge values (`ridge_values`) of the distance transform of ``labels == lbl`` from the boxes of the
+    components (`gather_components`) that hold the class, without the class's frame-wide box.
+
+    A pixel of component C lies nearer (in the chamfer metric, which is at least the larger coordinate
+    difference) to a pixel off the mask inside C's box grown by 1 px than to any pixel outside it (along a
+    row or column from it, the first pixel outside C is of no tracked class), and its neighbours lie in that
+    box too: its distance and ridge test see only the box (grown by 2 px here). A ridge pixel at least 1.5 px
+    deep has its 8 neighbours on the mask, so components with fewer than 9 pixels of the class have none
+    (`floor` must be > 1.4).
+
+    Returns
+    -------
+    values : (R,) float32
+        Ridge values of the class, component by component (each in raster order).
+    count : int
+        Pixels of the class in the components.
+    """
+    h, w = labels.shape
+    k = start.shape[0] - 1
+    parts = []
+    total = 0
+    for comp in range(k):
+        cnt = 0
+        for i in range(start[comp], start[comp + 1]):
+            if labels[ys[i], xs[i]] == lbl:
+                cnt += 1
+        total += cnt
+        if cnt < 9:
+            continue
+        ya = max(boxes[comp, 1] - 2, 0)
+        yb = min(boxes[comp, 3] + 3, h)
+        xa = max(boxes[comp, 0] - 2, 0)
+        xb = min(boxes[comp, 2] + 3, w)
+        m = np.empty((yb - ya, xb - xa), np.uint8)
+        for y in range(ya, yb):
+            for x in range(xa, xb):
+                m[y - ya, x - xa] = 1 if labels[y, x] == lbl else 0
+        dt = np.empty(m.shape, np.float32)
+        chamfer_distance(m, dt)
+        parts.append(ridge_values_of(dt, ids[ya:yb, xa:xb], comp_id[comp], floor))
+    n = 0
+    for q in parts:
+        n += q.shape[0]
+    out = np.empty(n, np.float32)
+    n = 0
+    for q in parts:
+        out[n:n + q.shape[0]] = q
+        n += q.shape[0]
+    return out, total
+
+
+@njit(cache=True, nogil=True)
+def ridge_values_of(dt, ids, cid, floor):
+    """`ridge_values` of the pixels whose `ids` (H, W) int32 is `cid` only (one component's ridge in a crop
+    that may hold parts of others).
+    """
+    h, w = dt.shape
+    out = np.empty(h * w, np.float32)
+    k = 0
+    for y in range(h):
+        for x in range(w):
+            v = dt[y, x]
+            if v < floor or ids[y, x] != cid:
+                continue
+            top = True
+            for dy in range(-1, 2):
+                yy = y + dy
+                if yy < 0 or yy >= h:
+                    continue
+                for dx in range(-1, 2):
+                    xx = x + dx
+                    if xx < 0 or xx >= w:
+                        continue
+                    if dt[yy, xx] > v:
+                        top = False
+            if top:
+                out[k] = v
+                k += 1
+    return out[:k].copy()
+
+
+@njit(cache=True, nogil=True)
 def ridge_values(dt, floor):
     """Values of the distance transform `dt` (H, W) float32 on its ridge: pixels at least `floor` deep that
     no 8-neighbour inside the image exceeds, in raster order (float32).
@@ -237,9 +455,9 @@ def _pca(x, y, sel):
 
 
 @njit(cache=True, nogil=True)
-def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
-    """Best (score, angle, offset, class slot) over `angles` and classes of points at (dx, dy) from the
-    search's centre, of class slots `slot` (contiguous arrays gathered once per search); see `_best_line`.
+def _scan_full(dx, dy, slot, bands, angles, rmax, hist, cum):
+    """`_scan` over every bin (the first maximum in the order angle, class slot, bin, also when no band
+    scores above 0); `hist` (float64 here) is left as it is.
     """
     ncls = bands.shape[0]
     flank = 2
@@ -279,6 +497,108 @@ def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
     return best, best_a, best_r, best_c
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c):
+    """The band sweep of `_scan` at one angle whose histogram is rows row0 .. row0 + ncls of `hist`."""
+    ncls = bands.shape[0]
+    flank = 2
+    nbins = hist.shape[1]
+    for c in range(ncls):
+        nb = int(math.ceil(bands[c]))
+        if nb <= 0 or total[c] <= best:
+            continue
+        jlo = max(flank, lo - nb + 1)
+        jhi = min(nbins - nb - flank, hi)
+        if jlo > jhi:
+            continue
+        # cum[q - q0]: the class's points in bins q0 .. q - 1 (there are none below lo, and q0 <= lo)
+        q0 = jlo - flank
+        q1 = jhi + nb + flank
+        cum[0] = 0
+        for q in range(q0, q1):
+            cum[q - q0 + 1] = cum[q - q0] + hist[row0 + c, q]
+        for j in range(jlo, jhi + 1):
+            k = j - q0
+            inside = cum[k + nb] - cum[k]
+            if inside <= best:
+                continue
+            side = (cum[k] - cum[k - flank]) + (cum[k + nb + flank] - cum[k + nb])
+            sc = inside - 0.5 * side
+            if sc > best:
+                best = sc
+                best_a = a
+                best_r = (j - off) + nb / 2.0 - rmax
+                best_c = c
+    for c in range(ncls):
+        for q in range(lo, hi + 1):
+            hist[row0 + c, q] = 0
+    return best, best_a, best_r, best_c
+
+
+@njit(cache=True, nogil=True)
+def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
+    """Best (score, angle, offset, class slot) over `angles` and classes of points at (dx, dy) from the
+    search's centre, of class slots `slot` (contiguous arrays gathered once per search); see `_best_line`.
+    `hist` (2 ncls, nbins) int32 must be zero (it is left so), `cum` (nbins + 1,) int64 is scratch.
+
+    Only bands that hold a point can score above 0: per angle the bins between the lowest and highest
+    occupied one (less a band, plus the flanks) are swept, which gives the first maximum of `_scan_full`
+    (angle, class slot, bin order) whenever that maximum is above 0; otherwise `_scan_full` runs. Two
+    angles share one pass over the points (independent histograms: more work in flight).
+    """
+    ncls = bands.shape[0]
+    best = -1e18
+    best_a = 0.0
+    best_r = 0.0
+    best_c = -1
+    nbins = hist.shape[1]
+    off = 4 + int(math.ceil(bands.max()))
+    n = dx.shape[0]
+    total = np.zeros(ncls, np.int64)
+    for i in range(n):
+        total[slot[i]] += 1
+    na = angles.shape[0]
+    for ia in range(0, na, 2):
+        a1 = angles[ia]
+        nx1 = -math.sin(a1)
+        ny1 = math.cos(a1)
+        two = ia + 1 < na
+        a2 = angles[ia + 1] if two else a1
+        nx2 = -math.sin(a2)
+        ny2 = math.cos(a2)
+        lo1 = nbins
+        hi1 = -1
+        lo2 = nbins
+        hi2 = -1
+        if two:
+            for i in range(n):
+                s = slot[i]
+                b1 = int(dx[i] * nx1 + dy[i] * ny1 + rmax) + off
+                b2 = int(dx[i] * nx2 + dy[i] * ny2 + rmax) + off
+                hist[s, b1] += 1
+                hist[ncls + s, b2] += 1
+                lo1 = min(lo1, b1)
+                hi1 = max(hi1, b1)
+                lo2 = min(lo2, b2)
+                hi2 = max(hi2, b2)
+        else:
+            for i in range(n):
+                b1 = int(dx[i] * nx1 + dy[i] * ny1 + rmax) + off
+                hist[slot[i], b1] += 1
+                lo1 = min(lo1, b1)
+                hi1 = max(hi1, b1)
+        best, best_a, best_r, best_c = _sweep(hist, 0, lo1, hi1, bands, total, cum, off, rmax, a1,
+                                              best, best_a, best_r, best_c)
+        if two:
+            best, best_a, best_r, best_c = _sweep(hist, ncls, lo2, hi2, bands, total, cum, off, rmax, a2,
+                                                  best, best_a, best_r, best_c)
+    if best_c < 0 or best <= 0.0:
+        fh = np.zeros((ncls, nbins), np.float64)
+        fc = np.zeros(nbins + 1, np.float64)
+        return _scan_full(dx, dy, slot, bands, angles, rmax, fh, fc)
+    return best, best_a, best_r, best_c
+
+
 @njit(cache=True, nogil=True)
 def _best_line(x, y, cls, sel, cidx, bands):
     """Hough search, coarse (5°, on at most ~800 points) then fine (0.5°), over the selected points of each
@@ -302,8 +622,8 @@ def _best_line(x, y, cls, sel, cidx, bands):
     y0 = 0.5 * (ymin + ymax)
     rmax = math.hypot(xmax - xmin, ymax - ymin) / 2.0 + 2.0
     nb = int(math.ceil(bands.max()))
-    hist = np.zeros((bands.shape[0], int(2 * rmax) + 1 + 2 * nb + 10), np.float64)
-    cum = np.zeros(hist.shape[1] + 1, np.float64)
+    hist = np.zeros((2 * bands.shape[0], int(2 * rmax) + 1 + 2 * nb + 10), np.int32)
+    cum = np.zeros(hist.shape[1] + 1, np.int64)
     # the coarse pass on a subsample of the points when there are many
     idx = np.nonzero(sel)[0]
     step = max(1, idx.shape[0] // 800)

@@ -61,6 +61,62 @@ def ridge_values(dt: np.ndarray, floor: float) -> np.ndarray:
     return dt[(dt >= top) & (dt >= floor)].astype(np.float32)
 
 
+def gather_components(ids: np.ndarray, n: int, labels: np.ndarray, min_area: int):
+    """`_color_kernels.gather_components`: the components of the label image `ids` (0 = none) numbered by
+    their first pixel in raster order, with their `ids` number and box.
+    """
+    flat = ids.ravel()
+    fg = np.flatnonzero(flat)
+    comps = [fg[flat[fg] == i] for i in np.unique(flat[fg])]
+    comps = sorted((c for c in comps if len(c) >= min_area), key=lambda c: c[0])
+    w = ids.shape[1]
+    comp_label = np.array([labels.ravel()[c[-1]] for c in comps], np.uint8)
+    start = np.r_[0, np.cumsum([len(c) for c in comps])].astype(np.int64)
+    allpix = np.concatenate(comps) if comps else np.zeros(0, np.int64)
+    comp_id = np.array([flat[c[0]] for c in comps], np.int32)
+    boxes = np.array([(np.min(c % w), c[0] // w, np.max(c % w), c[-1] // w) for c in comps], np.int32).reshape(-1, 4)
+    return comp_label, start, (allpix % w).astype(np.int32), (allpix // w).astype(np.int32), comp_id, boxes
+
+
+def chamfer_distance(mask: np.ndarray) -> np.ndarray:
+    """`_color_kernels.chamfer_distance`: the 5 × 5 chamfer distance to the nearest zero pixel as the minimum
+    over all zero pixels of the cheapest combination of steps (1, 1.4, 2.1969; float32), found by a
+    Dijkstra-free relaxation until nothing changes (slow; small masks only). Outside the image is not zero.
+    """
+    a, b, c = (np.float32(v) for v in (1.0, 1.4, 2.1969))
+    steps = [(0, 1, a), (1, 0, a), (1, 1, b), (1, -1, b), (1, 2, c), (2, 1, c), (1, -2, c), (2, -1, c)]
+    h, w = mask.shape
+    big = np.float32(1e30)
+    d = np.where(mask == 0, np.float32(0), big).astype(np.float32)
+    while True:
+        old = d.copy()
+        for dy, dx, cost in steps:
+            for sy, sx in ((dy, dx), (-dy, -dx)):
+                src = np.full((h, w), big, np.float32)
+                ys = slice(max(sy, 0), h + min(sy, 0))
+                yd = slice(max(-sy, 0), h + min(-sy, 0))
+                xs_ = slice(max(sx, 0), w + min(sx, 0))
+                xd = slice(max(-sx, 0), w + min(-sx, 0))
+                src[yd, xd] = d[ys, xs_]
+                d = np.minimum(d, (src + cost).astype(np.float32))
+        if np.array_equal(d, old):
+            return d
+
+
+def class_ridge(labels: np.ndarray, ids: np.ndarray, start, xs, ys, comp_id, lbl: int, floor: float,
+                dt: np.ndarray):
+    """`_color_kernels.class_ridge` from `dt`, the distance transform of the whole mask ``labels == lbl``
+    (the boxes' shortcut is what the kernel adds): the sorted ridge values of the listed components, and
+    their pixels of the class.
+    """
+    top = ndimage.maximum_filter(dt, size=3, mode="constant", cval=-np.inf)
+    ridge = (dt >= top) & (dt >= floor) & np.isin(ids, comp_id)
+    count = 0
+    for c in range(len(start) - 1):
+        count += int(np.sum(labels[ys[start[c]:start[c + 1]], xs[start[c]:start[c + 1]]] == lbl))
+    return np.sort(dt[ridge].astype(np.float32)), count
+
+
 def _pca(x: np.ndarray, y: np.ndarray, sel: np.ndarray):
     n = int(np.sum(sel))
     if n == 0:

@@ -201,6 +201,7 @@ class ColorDetector:
         ncls = len(palette) + 1
         self._tracked = np.zeros(256, bool)
         self._tracked[[i + 1 for i in palette.tracked]] = True
+        self._tracked_u8 = self._tracked.astype(np.uint8)
         # colours that may hold thin and thick rods: a single rod may be up to 2.2 times the expected width
         self._multi = np.zeros(256)
         self._multi[[i + 1 for i, c in enumerate(palette.colors) if c.rodtype is None]] = 2.2
@@ -266,11 +267,13 @@ class ColorDetector:
         return labels, self.model.wall_bgr / g
 
     # ---- detection -------------------------------------------------------------------------------------
-    def _label_widths(self, shapes: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
+    def _label_widths(self, shapes: np.ndarray, labels: np.ndarray | None = None,
+                      comps: tuple | None = None) -> np.ndarray:
         """Expected width per label: given, learned, or from the widths of the frame's clean one-class
         components of that class: their 40th percentile when the colour holds one rod type (composite
         components read wider), else their upper quartile (a thick rod must not pass for two thin ones side
-        by side); for a class with fewer than two, the ridge width of its pixels (`_ridge_width`).
+        by side); for a class with fewer than two, the ridge width of its pixels (`_ridge_width`; with
+        `comps`, the frame's components from `_components`, the same figure from each component's box).
         """
         widths = np.zeros(256)
         if len(shapes):
@@ -295,21 +298,37 @@ class ColorDetector:
                 elif labels is not None and np.any(dom == lbl):
                     # few clean rods of this colour (a sparse frame, or all of them crossing others): the
                     # ridge of the distance transform measures the width through crossings
-                    widths[lbl] = _ridge_width(labels == lbl, 75.0 if not single else 40.0) or typical
+                    pct = 75.0 if not single else 40.0
+                    ridge = _ridge_width(labels == lbl, pct) if comps is None else \
+                        _ridge_width_components(labels, lbl, pct, comps)
+                    widths[lbl] = ridge or typical
                 elif clean.sum() >= 2:
                     widths[lbl] = float(np.percentile(wrms[clean], 40 if single else 75))
                 else:
                     widths[lbl] = typical
         return widths
 
+    def _components(self, labels: np.ndarray) -> tuple:
+        """8-connected components of the tracked classes with their pixel lists: OpenCV's labelling and
+        `_color_kernels.gather_components` (the same result as `_color_kernels.label_components(labels,
+        tracked, 8, False)`, several times faster). Returns comp_label, start, xs, ys, the (H, W) int32
+        component image of OpenCV, each component's number in it and its box (see `gather_components`).
+        """
+        import cv2
+
+        mask = cv2.LUT(labels, self._tracked_u8)
+        n, ids = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+        return (*_k.gather_components(ids, n, labels, 8), ids)
+
     def __call__(self, image: np.ndarray) -> Table:
         """Detect the rods of one frame; see `detect_rods`."""
         image = check_image(image)
         labels, wall = self.classify(image)
         # components of the tracked classes (untracked ones, black rods, occlude: `_join` bridges them)
-        _, start, xs, ys = _k.label_components(labels, self._tracked, 8, False)
+        comps = self._components(labels)
+        _, start, xs, ys = comps[:4]
         shapes = _k.component_shapes(start, xs, ys, labels)
-        widths = self._label_widths(shapes, labels)
+        widths = self._label_widths(shapes, labels, comps)
         fit_widths = np.where(self._tracked, widths, 0.0)
         # an occluder is at most the widest rod, crossed at a shallow angle
         max_gap = 4.0 * float(widths[1:len(self.palette) + 1].max()) + 4.0
@@ -410,6 +429,20 @@ def _ridge_width(mask: np.ndarray, pct: float) -> float | None:
     if len(ridge) < 10:
         return None
     # a pixel centre at depth d from the edge sits in a band of width 2 d (about one pixel less)
+    return float(np.percentile(2.0 * ridge, pct))
+
+
+def _ridge_width_components(labels: np.ndarray, lbl: int, pct: float, comps: tuple) -> float | None:
+    """`_ridge_width` of ``labels == lbl`` from the boxes of the components that hold the class
+    (`_color_kernels.class_ridge`: much less area than the class's box in a frame of scattered rods); the
+    same figure (the percentile does not depend on the order of the values).
+    """
+    _, start, xs, ys, comp_id, boxes, ids = comps
+    ridge, count = _k.class_ridge(labels, ids, start, xs, ys, comp_id, boxes, lbl, MIN_WIDTH / 2)
+    if count < 40 and np.count_nonzero(labels == lbl) < 40:
+        return None
+    if len(ridge) < 10:
+        return None
     return float(np.percentile(2.0 * ridge, pct))
 
 

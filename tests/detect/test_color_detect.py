@@ -210,3 +210,25 @@ def test_mean_sin_of_isotropic_rods():
     for lo, hi in ((0.5, 0.95), (0.2, 0.6), (0.9, 1.0)):
         sel = (s >= lo) & (s <= hi)
         np.testing.assert_allclose(_mean_sin(np.array([lo]), np.array([hi])), [s[sel].mean()], atol=2e-3)
+
+
+def test_fast_components_and_widths_are_the_former_ones(mixture_frames, detector):
+    """On rendered mixture frames the detector's components (OpenCV's labelling gathered) and expected
+    widths (the ridge from component boxes, for colours with few clean rods) are exactly those of the
+    union-find kernel and the frame-wide distance transform they replaced."""
+    from detect import _color_kernels as K
+
+    ridge_colours = 0
+    for im, _ in mixture_frames:
+        labels, _ = detector.classify(im)
+        comps = detector._components(labels)
+        old = K.label_components(labels, detector._tracked, 8, False)
+        for g, o in zip(comps[:4], old, strict=True):
+            np.testing.assert_array_equal(g, o)
+        shapes = K.component_shapes(*old[1:], labels)
+        np.testing.assert_array_equal(detector._label_widths(shapes, labels, comps),
+                                      detector._label_widths(shapes, labels))
+        clean = (shapes[:, 0] >= 40) & (shapes[:, 1] >= 3 * np.maximum(shapes[:, 2], 1.0)) & (shapes[:, 4] >= 0.8)
+        ridge_colours += sum(int(np.sum(clean & (shapes[:, 3] == c)) < 2 and np.any(shapes[:, 3] == c))
+                             for c in range(1, len(detector.palette) + 1))
+    assert ridge_colours >= 2  # the ridge fallback was exercised

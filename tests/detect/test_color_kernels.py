@@ -267,3 +267,116 @@ def test_refine_rods_end_is_not_pulled_by_a_faint_shadow():
     np.testing.assert_allclose(out, R.refine_rods(img, labels, rods, np.array([1], np.uint8), wall, 30.0), atol=1e-9)
     assert int(out[0, 7]) == 6
     assert abs(out[0, 2] - 110.0) < 0.4
+
+
+# --------------------------------------------------------------------------------------------------------
+# the faster components, ridge and Hough scan (same results as the kernels they replace)
+# --------------------------------------------------------------------------------------------------------
+def _rod_scene(seed, shape=(90, 130), n=9):
+    """A label image of random thick lines of classes 1-4 (4: untracked), some crossing, some at the border."""
+    rng = np.random.default_rng(seed)
+    labels = np.zeros(shape, np.uint8)
+    for _ in range(n):
+        p = rng.integers(-10, max(shape) + 10, 4)
+        cv2.line(labels, (int(p[0]), int(p[1])), (int(p[2]), int(p[3])), int(rng.integers(1, 5)),
+                 int(rng.integers(1, 12)))
+    labels[rng.random(shape) < 0.003] = 2
+    return labels
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_gather_components_of_opencv_labels_is_label_components(seed):
+    """OpenCV's labelling (any numbering) gathered by the kernel gives label_components' exact output."""
+    labels = _rod_scene(seed)
+    active = np.zeros(256, bool)
+    active[1:4] = True
+    mask = active[labels].astype(np.uint8)
+    for algo in (cv2.CCL_SAUF, cv2.CCL_SPAGHETTI):  # raster-ordered and block-ordered numbering
+        n, ids = cv2.connectedComponentsWithAlgorithm(mask, 8, cv2.CV_32S, algo)
+        got = K.gather_components(ids, n, labels, 8)
+        old = K.label_components(labels, active, 8, False)
+        for g, o in zip(got[:4], old, strict=True):
+            np.testing.assert_array_equal(g, o)
+        for g, r in zip(got, R.gather_components(ids, n, labels, 8), strict=True):
+            np.testing.assert_array_equal(g, r)
+        assert len(got[1]) >= 3  # two components or more
+
+
+def test_chamfer_distance_is_opencvs():
+    """The 5 × 5 chamfer distance: the cheapest combination of steps (reference), and OpenCV's
+    distanceTransform(DIST_L2, 5) to within its fixed-point rounding (equal in float32 on IPP builds)."""
+    rng = np.random.default_rng(5)
+    for k in range(6):
+        m = (_rod_scene(10 + k, shape=(40, 57), n=5) > 0).astype(np.uint8)
+        if k == 5:
+            m[:] = 1  # no zero pixel: everything stays far
+            m[0, 0] = 0
+        if k == 4:
+            m |= (rng.random(m.shape) < 0.6).astype(np.uint8)
+        got = np.empty(m.shape, np.float32)
+        K.chamfer_distance(m, got)
+        np.testing.assert_allclose(got, R.chamfer_distance(m), rtol=0, atol=2e-5)
+        np.testing.assert_allclose(got, cv2.distanceTransform(m, cv2.DIST_L2, 5), rtol=0, atol=1e-4)
+    # a band 9 px wide: its centre row lies 5 steps from the wall
+    band = np.zeros((30, 40), np.uint8)
+    band[10:19, 5:35] = 1
+    got = np.empty(band.shape, np.float32)
+    K.chamfer_distance(band, got)
+    assert got[14, 20] == np.float32(5.0) and got[10, 20] == np.float32(1.0)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_class_ridge_from_component_boxes_is_the_whole_masks(seed):
+    """The ridge of one class from the boxes of its components equals the ridge of the distance transform
+    of the whole frame's mask (crossings, other classes beside it, the image border)."""
+    labels = _rod_scene(20 + seed, n=12)
+    active = np.zeros(256, bool)
+    active[1:4] = True
+    n, ids = cv2.connectedComponents(active[labels].astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+    comp_label, start, xs, ys, comp_id, boxes = K.gather_components(ids, n, labels, 8)
+    seen = 0
+    for lbl in (1, 2, 3):
+        got, count = K.class_ridge(labels, ids, start, xs, ys, comp_id, boxes, lbl, 1.5)
+        dt = np.empty(labels.shape, np.float32)
+        K.chamfer_distance((labels == lbl).astype(np.uint8), dt)
+        ref, ref_count = R.class_ridge(labels, ids, start, xs, ys, comp_id, lbl, 1.5, dt)
+        np.testing.assert_array_equal(np.sort(got), ref)
+        assert count == ref_count
+        seen += len(got)
+    assert seen > 50
+
+
+def test_scan_matches_full_sweep_and_reference():
+    """The Hough scan that sweeps only occupied bins picks what the full sweep (and the numpy reference)
+    picks: the first maximum over angle, class, bin."""
+    rng = np.random.default_rng(7)
+    for trial in range(30):
+        n = int(rng.integers(1, 400))
+        x = rng.normal(0, 1, n) * rng.uniform(1, 30) + 50
+        y = x * rng.uniform(-2, 2) + rng.normal(0, rng.uniform(0.5, 6), n)
+        if trial % 3 == 0:
+            x, y = np.rint(x), np.rint(y)  # pixel lattice: many ties
+        cls = rng.integers(1, 4, n).astype(np.uint8)
+        cidx = np.zeros(256, np.int64)
+        cidx[1:4] = np.arange(3)
+        bands = rng.uniform(2.0, 9.0, 3)
+        idx = np.arange(n)
+        x0, y0 = 0.5 * (x.min() + x.max()), 0.5 * (y.min() + y.max())
+        rmax = math.hypot(np.ptp(x), np.ptp(y)) / 2.0 + 2.0
+        nb = int(math.ceil(bands.max()))
+        nbins = int(2 * rmax) + 1 + 2 * nb + 10
+        angles = np.arange(36) * (math.pi / 36)
+        dx, dy, slot = x - x0, y - y0, cidx[cls]
+        hist = np.zeros((6, nbins), np.int32)
+        got = K._scan(dx, dy, slot, bands, angles, rmax, hist, np.zeros(nbins + 1, np.int64))
+        assert not hist.any()  # left zero for the next call
+        full = K._scan_full(dx, dy, slot, bands, angles, rmax, np.zeros((3, nbins)), np.zeros(nbins + 1))
+        ref = R._scan(x, y, cls, idx, cidx, bands, angles, x0, y0, rmax, nbins)
+        assert got == full
+        assert got[3] == ref[3] and got[1] == ref[1]
+        assert got[0] == pytest.approx(ref[0]) and got[2] == pytest.approx(ref[2])
+    # no points: the full sweep's answer (no class)
+    e = np.zeros(0)
+    got = K._scan(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((6, 40), np.int32),
+                  np.zeros(41, np.int64))
+    assert got == K._scan_full(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((3, 40)), np.zeros(41))
