@@ -1376,3 +1376,144 @@ def hinge_rss_sorted(t, y, m, taus, out):
             z2 = (b[2, a] - l20 * z0 - l21 * z1) / l22
             fit += z0 * z0 + z1 * z1 + z2 * z2
         out[g] = syy - fit
+
+
+@njit(cache=True, error_model="numpy")
+def spline_fit(t, y, m, times, n, theta, jumps, var):
+    """Continuous piecewise-linear least squares with knots at `times`, in node values (reference:
+    ``tracker.trendfilter._Spline``: the same nodes, normal matrix, relative ridge of 1e-12 on its diagonal).
+
+    Nodes: 0, the knots clipped to [1e-3, n − 1 − 1e-3], n − 1. The tridiagonal normal matrix H is factored
+    as L D Lᵀ; the band of H⁻¹ that the slope changes need comes from the Takahashi recursion, O(n + K).
+
+    Parameters
+    ----------
+    t : (N,) float ndarray
+        Sorted times of the observed samples.
+    y : (N, k) float ndarray
+    m : (N,) float ndarray
+    times : (K,) float ndarray
+        Sorted knot times.
+    n : int
+        Frames (the last node is n − 1).
+    theta : (K + 2, k) float ndarray
+        Output: node values.
+    jumps : (K, k) float ndarray
+        Output: slope changes at the knots (data units per frame).
+    var : (K,) float ndarray
+        Output: variance of each slope change for unit noise (cᵢᵀ H⁻¹ cᵢ).
+    """
+    K = times.shape[0]
+    N = K + 2
+    k = y.shape[1]
+    nodes = np.empty(N)
+    nodes[0] = 0.0
+    nodes[N - 1] = n - 1.0
+    for i in range(K):
+        v = times[i]
+        nodes[i + 1] = min(max(v, 1e-3), n - 1 - 1e-3)
+    h0 = np.zeros(N)
+    h1 = np.zeros(N)
+    B = np.zeros((N, k))
+    seg = 0
+    for s in range(t.shape[0]):
+        ts = t[s]
+        while seg < N - 2 and ts >= nodes[seg + 1]:
+            seg += 1
+        al = (ts - nodes[seg]) / (nodes[seg + 1] - nodes[seg])
+        w = m[s]
+        h0[seg] += w * (1 - al) * (1 - al)
+        h0[seg + 1] += w * al * al
+        h1[seg] += w * al * (1 - al)
+        for a in range(k):
+            B[seg, a] += w * (1 - al) * y[s, a]
+            B[seg + 1, a] += w * al * y[s, a]
+    hmax = 0.0
+    for i in range(N):
+        hmax = max(hmax, h0[i])
+    ridge = 1e-12 * max(hmax, 1e-300)
+    # L D Lᵀ of the tridiagonal H (diagonal h0 + ridge, off-diagonal h1)
+    d = np.empty(N)
+    lo = np.zeros(N)            # lo[i] = L[i + 1, i]
+    d[0] = h0[0] + ridge
+    for i in range(1, N):
+        lo[i - 1] = h1[i - 1] / d[i - 1]
+        d[i] = h0[i] + ridge - lo[i - 1] * h1[i - 1]
+    for a in range(k):
+        z = np.empty(N)
+        z[0] = B[0, a]
+        for i in range(1, N):
+            z[i] = B[i, a] - lo[i - 1] * z[i - 1]
+        theta[N - 1, a] = z[N - 1] / d[N - 1]
+        for i in range(N - 2, -1, -1):
+            theta[i, a] = z[i] / d[i] - lo[i] * theta[i + 1, a]
+    # the band of Σ = H⁻¹ (Takahashi): Σ_ii, Σ_i,i+1, Σ_i,i+2
+    s0 = np.empty(N)
+    s1 = np.zeros(N)
+    s2 = np.zeros(N)
+    s0[N - 1] = 1.0 / d[N - 1]
+    for i in range(N - 2, -1, -1):
+        s1[i] = -lo[i] * s0[i + 1]
+        if i + 2 < N:
+            s2[i] = -lo[i] * s1[i + 1]
+        s0[i] = 1.0 / d[i] - lo[i] * s1[i]
+    for i in range(K):
+        ha = nodes[i + 1] - nodes[i]
+        hb = nodes[i + 2] - nodes[i + 1]
+        c0 = 1.0 / ha
+        c1 = -1.0 / ha - 1.0 / hb
+        c2 = 1.0 / hb
+        for a in range(k):
+            jumps[i, a] = c0 * theta[i, a] + c1 * theta[i + 1, a] + c2 * theta[i + 2, a]
+        var[i] = (c0 * c0 * s0[i] + c1 * c1 * s0[i + 1] + c2 * c2 * s0[i + 2]
+                  + 2 * (c0 * c1 * s1[i] + c1 * c2 * s1[i + 1] + c0 * c2 * s2[i]))
+
+
+@njit(cache=True, error_model="numpy")
+def prune_linear(t, y, m, times, cost, n, keep):
+    """Backward elimination of knots (reference: ``tracker.trendfilter._prune_linear_numpy``): while the knot
+    whose removal raises ½ RSS least (½ ‖jump‖² / var, `spline_fit`) costs less than `cost`, drop it.
+
+    Parameters
+    ----------
+    t, y, m : as in `spline_fit`
+    times : (K,) float ndarray
+    cost : float
+    n : int
+    keep : (K,) bool ndarray
+        Output: the knots kept.
+    """
+    K = times.shape[0]
+    k = y.shape[1]
+    for i in range(K):
+        keep[i] = True
+    left = K
+    while left > 0:
+        idx = np.empty(left, np.int64)
+        q = 0
+        for i in range(K):
+            if keep[i]:
+                idx[q] = i
+                q += 1
+        tk = times[idx]
+        theta = np.empty((left + 2, k))
+        jumps = np.empty((left, k))
+        var = np.empty(left)
+        spline_fit(t, y, m, tk, n, theta, jumps, var)
+        best = -1
+        bg = np.inf
+        for i in range(left):
+            g = 0.0
+            for a in range(k):
+                g += jumps[i, a] * jumps[i, a]
+            g = g / var[i]
+            if not np.isfinite(g):
+                g = 0.0
+            g *= 0.5
+            if g < bg:
+                bg = g
+                best = i
+        if bg >= cost:
+            break
+        keep[idx[best]] = False
+        left -= 1

@@ -554,6 +554,15 @@ def _clusters(kinks: np.ndarray) -> list[np.ndarray]:
     return np.split(kinks, breaks)
 
 
+def _runs(kinks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and last row (float) of each run of consecutive kink rows (`_clusters` without the split)."""
+    kinks = np.asarray(kinks, dtype=np.float64)
+    if len(kinks) == 0:
+        return np.zeros(0), np.zeros(0)
+    br = np.flatnonzero(np.diff(kinks) > 1)
+    return kinks[np.r_[0, br + 1]], kinks[np.r_[br, len(kinks) - 1]]
+
+
 def _polish(y: np.ndarray, m: np.ndarray, kinks: np.ndarray, order: int, *, times: np.ndarray | None = None,
             cost: float | None = None):
     """Least squares with the kinks fixed; sub-frame kink times from the adjoining lines (order 2).
@@ -574,11 +583,11 @@ def _polish(y: np.ndarray, m: np.ndarray, kinks: np.ndarray, order: int, *, time
                 times = _prune_constant(y, m, times, cost)
         return _polish_constant(y, m, times)
     if times is None:
-        clusters = _clusters(kinks)
-        # a row j of D² is centred on frame j + 1
-        times = np.array([c.mean() + 1.0 for c in clusters])
-        lo = np.array([c[0] - 1.0 for c in clusters])
-        hi = np.array([c[-1] + 3.0 for c in clusters])
+        first, last = _runs(kinks)
+        # a row j of D² is centred on frame j + 1 (the mean of a run of consecutive rows is its midpoint)
+        times = 0.5 * (first + last) + 1.0
+        lo = first - 1.0
+        hi = last + 3.0
         for _ in range(6):
             for _ in range(2):
                 times = _refine_times(t[obs], y[obs], m[obs], times, lo, hi)
@@ -592,12 +601,42 @@ def _polish(y: np.ndarray, m: np.ndarray, kinks: np.ndarray, order: int, *, time
                     break
             else:
                 times, lo, hi = times[keep], lo[keep], hi[keep]
-    sp = _Spline.fit(t[obs], y[obs], m[obs], times, n)
-    values, deriv = sp.evaluate(t)
-    return values, deriv, times, sp.jumps(), sp.significance()
+    values, deriv, jumps, sig = _spline_fit(t[obs], y[obs], m[obs], times, n, t)
+    return values, deriv, times, jumps, sig
+
+
+def _spline_fit(t, y, m, times, n, t_eval):
+    """The final spline of `_polish` by the kernel ``spline_fit`` (reference: `_Spline`): values and slopes at
+    t_eval, slope changes at the knots and their significance.
+    """
+    from tracker import _tf_kernels as kern
+
+    K, k = len(times), y.shape[1]
+    theta, jumps, var = np.empty((K + 2, k)), np.empty((K, k)), np.empty(K)
+    times = np.ascontiguousarray(times, dtype=np.float64)
+    kern.spline_fit(np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                    np.ascontiguousarray(m, dtype=np.float64), times, int(n), theta, jumps, var)
+    sp = _Spline(np.concatenate([[0.0], np.clip(times, 1e-3, n - 1 - 1e-3), [float(n - 1)]]), theta, None, None,
+                 None)
+    values, deriv = sp.evaluate(t_eval)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sig = np.linalg.norm(jumps, axis=1) / np.sqrt(var * k)
+    return values, deriv, jumps, np.where(np.isfinite(sig), sig, 0.0)
 
 
 def _prune_linear(t, y, m, times, cost, n):
+    """`_prune_linear_numpy` by the kernel ``prune_linear``."""
+    from tracker import _tf_kernels as kern
+
+    keep = np.ones(len(times), np.bool_)
+    if len(times):
+        kern.prune_linear(np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                          np.ascontiguousarray(m, dtype=np.float64), np.asarray(times, dtype=np.float64),
+                          float(cost), int(n), keep)
+    return keep
+
+
+def _prune_linear_numpy(t, y, m, times, cost, n):
     """Mask of the kinks kept by backward elimination: drop the kink whose removal costs least in ½ χ²
     while that is below `cost`. Removing kink i imposes C_i θ = 0 on the spline's node values, which raises
     the RSS by Σ_c (C_i θ_c)² / (C_iᵀ H⁻¹ C_i) (H: the normal matrix).

@@ -319,6 +319,35 @@ def test_hinge_rss_kernel_matches_the_numpy_reference():
         assert np.argmin(out) == np.argmin(ref)
 
 
+def test_spline_and_prune_kernels_match_the_numpy_reference():
+    """spline_fit (node values, slope changes, their variances via the Takahashi band of H⁻¹) against
+    `_Spline`, and the backward elimination prune_linear against `_prune_linear_numpy`, with missing frames,
+    unequal weights and knots of every size (some too small to pay a cost of 6)."""
+    y, _, kt, _ = standin(300, 3, 11, 5, noise=0.5)
+    t = np.arange(300.0)
+    m = np.random.default_rng(4).uniform(0.5, 1.5, 300)
+    m[::9] = 0.0
+    obs = m > 0
+    times = np.sort(np.concatenate([kt, [40.3, 41.9, 150.6, 299.5]]))     # extra knots the data do not need
+    for tk in (times, times[:1], np.zeros(0)):
+        sp = tf._Spline.fit(t[obs], y[obs], m[obs], tk, 300)
+        K = len(tk)
+        theta, jumps, var = np.empty((K + 2, 3)), np.empty((K, 3)), np.empty(K)
+        kern.spline_fit(t[obs], np.ascontiguousarray(y[obs]), m[obs], tk, 300, theta, jumps, var)
+        np.testing.assert_allclose(theta, sp.theta, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(jumps, sp.jumps(), rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(var, sp._jump_variance(), rtol=1e-8)
+        values, deriv, jumps2, sig = tf._spline_fit(t[obs], y[obs], m[obs], tk, 300, t)
+        v0, d0 = sp.evaluate(t)
+        np.testing.assert_allclose(values, v0, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(deriv, d0, rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(sig, sp.significance(), rtol=1e-8)
+    keep = tf._prune_linear(t[obs], y[obs], m[obs], times, 6.0, 300)
+    ref = tf._prune_linear_numpy(t[obs], y[obs], m[obs], times, 6.0, 300)
+    np.testing.assert_array_equal(keep, ref)
+    assert 0 < keep.sum() < len(times) and keep[np.searchsorted(times, kt)].all()
+
+
 def test_refine_times_kernel_matches_the_numpy_reference():
     y, _, kt, _ = standin(300, 3, 6, 9, noise=0.5)
     t = np.arange(300.0)
