@@ -160,7 +160,8 @@ def main(argv=None) -> int:
     lam = 8.0
     from tracker import _tf_kernels as kern
 
-    tf.trend_filter(yd, lam=lam, solver="fast")              # compile / load the kernels
+    tf.trend_filter(yd, lam=lam, solver="fast")              # compile / load the kernels (solvers and the
+    tf.fit_trend(y, kink_cost=lam, solver="fast")            # polishing, which the cvxpy fit uses as well)
     t_first_cvx, _ = wall(lambda: tf.trend_filter(yd, lam=lam, solver="cvxpy"))
     t_cvx, xc = cpu(lambda: tf.trend_filter(yd, lam=lam, solver="cvxpy"), args.repeats)
     t_fast, xf = cpu(lambda: tf.trend_filter(yd, lam=lam, solver="fast"), args.repeats)

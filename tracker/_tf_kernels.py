@@ -89,6 +89,24 @@ def band_solve(ub, bw, b):
 
 
 @njit(cache=True, error_model="numpy")
+def band_solve_inv(ub, bw, inv, b):
+    """`band_solve` with the reciprocals of the factor's diagonal given (inv[j] = 1 / R[j, j]): no division on
+    the substitutions' critical path (about 25 % faster).
+    """
+    n = ub.shape[0]
+    for j in range(n):
+        f = b[j] * inv[j]
+        b[j] = f
+        for d in range(1, min(bw, n - 1 - j) + 1):
+            b[j + d] -= ub[j, d] * f
+    for j in range(n - 1, -1, -1):
+        s = b[j]
+        for d in range(1, min(bw, n - 1 - j) + 1):
+            s -= ub[j, d] * b[j + d]
+        b[j] = s * inv[j]
+
+
+@njit(cache=True, error_model="numpy")
 def _soc_step(u0, u1, d0, d1):
     """Largest α ≥ 0 with (u0, u1) + α (d0, d1) in the second-order cone (u strictly inside); inf if none."""
     nu = 0.0
@@ -179,6 +197,14 @@ def _cmul(cc, theta, out):
     """out_q = C_q θ = Σ_i cc[q, i] θ_{q+i}."""
     p, k = out.shape
     w = cc.shape[1]
+    if w == 3:                  # order 2, unrolled (about twice as fast)
+        for q in range(p):
+            c0 = cc[q, 0]
+            c1 = cc[q, 1]
+            c2 = cc[q, 2]
+            for a in range(k):
+                out[q, a] = c0 * theta[q, a] + c1 * theta[q + 1, a] + c2 * theta[q + 2, a]
+        return
     for q in range(p):
         for a in range(k):
             s = 0.0
@@ -193,6 +219,17 @@ def _ctmul(cc, u, out):
     p, k = u.shape
     w = cc.shape[1]
     out[:, :] = 0.0
+    if w == 3:                  # order 2, unrolled
+        for q in range(p):
+            c0 = cc[q, 0]
+            c1 = cc[q, 1]
+            c2 = cc[q, 2]
+            for a in range(k):
+                uq = u[q, a]
+                out[q, a] += c0 * uq
+                out[q + 1, a] += c1 * uq
+                out[q + 2, a] += c2 * uq
+        return
     for q in range(p):
         for i in range(w):
             for a in range(k):
@@ -301,6 +338,7 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
     dsc = np.empty((p, K))
     dzc = np.empty((p, K))
     rhs = np.empty(N)
+    dinv = np.empty(N)
     sm = np.empty((k, k))
 
     it = 0
@@ -391,12 +429,14 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
         if not band_cholesky(ab, bw):
             status = 2
             break
+        for i in range(N):
+            dinv[i] = 1.0 / ab[i, 0]
 
         # ---- predictor (affine) direction: rs = −λ
         for j in range(p):
             for a in range(K):
                 rs[j, a] = -lam[j, a]
-        _kkt_solve(cc, k, ab, bw, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
+        _kkt_solve(cc, k, ab, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
                    dxa, dta, dsa, dza)
         alpha = min(1.0, _max_step(s0, s1, dsa), _max_step(z0, z1, dza))
         sigma = (1.0 - alpha) ** 3
@@ -431,7 +471,7 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
             rs[j, 0] = x0
             for a in range(k):
                 rs[j, a + 1] = (g[j, a + 1] - x0 * lam[j, a + 1]) / l0
-        _kkt_solve(cc, k, ab, bw, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
+        _kkt_solve(cc, k, ab, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
                    dxc, dtc, dsc, dzc)
         alpha = min(1.0, 0.99 * min(_max_step(s0, s1, dsc), _max_step(z0, z1, dzc)))
 
@@ -457,7 +497,8 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
 
 
 @njit(cache=True, error_model="numpy")
-def _kkt_solve(cc, k, lb, bw, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs, dx, dt, ds, dz):
+def _kkt_solve(cc, k, lb, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs, dx, dt, ds,
+               dz):
     """One Newton solve with the factored reduced matrix; see `pdip_general`."""
     nn = rx.shape[0]
     p = rt.shape[0]
@@ -487,7 +528,7 @@ def _kkt_solve(cc, k, lb, bw, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn
     for i in range(nn):
         for a in range(k):
             rhs[i * k + a] = -rx[i, a] + tmpn[i, a]
-    band_solve(lb, bw, rhs)
+    band_solve_inv(lb, bw, dinv, rhs)
     for i in range(nn):
         for a in range(k):
             dx[i, a] = rhs[i * k + a]

@@ -308,7 +308,8 @@ def _solve_fast(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int,
             info = kern.pdip_solve(y, m, lw, order, x, 1e-8, 200)
             if info[1] == 0:
                 a = np.linalg.norm(_diff(x, order), axis=1)
-                active = a > 1e-5 * max(float(a.max()), 1e-300)
+                # relative to the largest kink, and not below 1e-10 noise units (exact data: none at all)
+                active = a > max(1e-5 * float(a.max()), 1e-10)
                 info = kern.active_set_solve(y, m, lw, order, active, x, True, _RELTOL, 1e-7, 400)
             if info[1] != 0:
                 active = np.zeros(n - order, np.bool_)
@@ -491,7 +492,8 @@ def fit_trend(Y, *, kink_cost: float = 12.0, mask=None, order: int = 2, solver: 
     sigma = noise_level(y, mask=obs, order=order) if noise is None else np.broadcast_to(
         np.asarray(noise, dtype=np.float64), (k,)).copy()
     if noise_floor is None:
-        rng_ = np.ptp(y[obs], axis=0) if obs.any() else np.zeros(k)
+        yo = y[obs]
+        rng_ = yo.max(axis=0) - yo.min(axis=0) if obs.any() else np.zeros(k)
         floor = 1e-9 * np.maximum(rng_, 1e-300)
     else:
         floor = np.broadcast_to(np.asarray(noise_floor, dtype=np.float64), (k,))
@@ -515,7 +517,8 @@ def fit_trend(Y, *, kink_cost: float = 12.0, mask=None, order: int = 2, solver: 
             x, act = _solve_fast(ys, m, kink_cost * w, order, warm)
             warm = None if act is None else (act, x)
             kinks = kink_indices(x, order=order, tol=1e-7) if act is None else np.flatnonzero(act)
-        a = np.linalg.norm(_diff(x, order), axis=1)
+        d = _diff(x, order)
+        a = np.sqrt(np.einsum("ij,ij->i", d, d))
         w = 1.0 / (a + eps)
         key = tuple(kinks.tolist())
         if key == prev:

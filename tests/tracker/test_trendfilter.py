@@ -170,6 +170,9 @@ def test_band_cholesky_matches_the_numpy_reference():
     kern.band_solve(fac, bw, x)
     np.testing.assert_allclose(x, ref, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(A @ x, b, atol=1e-10)
+    xi = b.copy()
+    kern.band_solve_inv(fac, bw, 1.0 / fac[:, 0], xi)          # the interior point's solve
+    np.testing.assert_allclose(xi, ref, rtol=1e-12, atol=1e-12)
     bad = ub.copy()
     bad[10, 0] = -1.0
     assert not kern.band_cholesky(bad, bw)
