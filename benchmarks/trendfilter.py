@@ -1,8 +1,8 @@
 """Speed of the trend filter: cvxpy + Clarabel against the fast numba solvers, and the whole fit stage.
 
-Rows (CPU time of this process, median of repeats; the machine is shared, so compare rows of one run; the
-fit-stage rows give wall time and, for one worker, the CPU time of this process, i.e. the wall time on an idle
-core):
+Rows (CPU time of this process, median of repeats, the cvxpy and fast calls of a row interleaved so that both
+see the same load; the machine is shared, so compare rows of one run; the fit-stage rows give wall time and,
+for one worker, the CPU time of this process, i.e. the wall time on an idle core):
 
 1. one solve of the weighted vector l1 trend filter on a 900-frame 3D trajectory (noise units, λ = 8):
    cvxpy + Clarabel (problem compiled once, then re-solved), the fast active-set solver, and the full-size
@@ -132,6 +132,18 @@ def cpu(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
+def cpu_interleaved(fns, repeats: int) -> list[tuple[float, object]]:
+    """`cpu` of several functions, called in turn each repeat (median CPU time and last result of each)."""
+    times = [[] for _ in fns]
+    outs = [None] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = time.process_time()
+            outs[i] = fn()
+            times[i].append(time.process_time() - t0)
+    return [(statistics.median(t), o) for t, o in zip(times, outs, strict=True)]
+
+
 def wall(fn) -> tuple[float, object]:
     t0 = time.perf_counter()
     out = fn()
@@ -163,15 +175,15 @@ def main(argv=None) -> int:
     tf.trend_filter(yd, lam=lam, solver="fast")              # compile / load the kernels (solvers and the
     tf.fit_trend(y, kink_cost=lam, solver="fast")            # polishing, which the cvxpy fit uses as well)
     t_first_cvx, _ = wall(lambda: tf.trend_filter(yd, lam=lam, solver="cvxpy"))
-    t_cvx, xc = cpu(lambda: tf.trend_filter(yd, lam=lam, solver="cvxpy"), args.repeats)
-    t_fast, xf = cpu(lambda: tf.trend_filter(yd, lam=lam, solver="fast"), args.repeats)
 
     def pdip():
         x = yd.copy()
         kern.pdip_solve(np.ascontiguousarray(yd), np.ones(900), np.full(898, lam), 2, x, 1e-11, 200)
         return x
 
-    t_ip, xi = cpu(pdip, args.repeats)
+    (t_cvx, xc), (t_fast, xf), (t_ip, xi) = cpu_interleaved(
+        [lambda: tf.trend_filter(yd, lam=lam, solver="cvxpy"), lambda: tf.trend_filter(yd, lam=lam, solver="fast"),
+         pdip], args.repeats)
     oc = tf.objective(yd, xc, lam=lam)
     gap_f = (tf.objective(yd, xf, lam=lam) - oc) / oc
     gap_i = (tf.objective(yd, xi, lam=lam) - oc) / oc
@@ -180,8 +192,10 @@ def main(argv=None) -> int:
     same_i = np.array_equal(kc, tf.kink_indices(xi, tol=1e-4))
 
     # ---- the whole reweighted fit
-    t_fit_cvx, fc = cpu(lambda: tf.fit_trend(y, kink_cost=lam, solver="cvxpy"), max(1, args.repeats // 2))
-    t_fit_fast, ff = cpu(lambda: tf.fit_trend(y, kink_cost=lam, solver="fast"), args.repeats)
+    # interleaved (cvxpy, fast, cvxpy, fast, ...) so that both see the same load on a shared machine
+    (t_fit_cvx, fc), (t_fit_fast, ff) = cpu_interleaved(
+        [lambda: tf.fit_trend(y, kink_cost=lam, solver="cvxpy"), lambda: tf.fit_trend(y, kink_cost=lam, solver="fast")],
+        args.repeats)
     same_fit = np.array_equal(fc.raw_kinks, ff.raw_kinks) and np.allclose(fc.knots, ff.knots, atol=1e-6)
 
     # ---- the fit stage on a drop
