@@ -15,6 +15,10 @@ velocity), with the rod's fitted centre and axis at the event time and its chang
   wall at that time and the velocity change points away from that wall (within 60° of its normal: a wall
   impulse lies in the friction cone around the normal). The x walls move during the excitation,
   ``x = ∓Lx/2 + A sin(2π f t + φ)`` for simulation time t = frame / fps < excitation duration;
+- **partner completion**: an event still without a partner, pushed away from a rod at contact whose event within
+  `time_tol` a wall or a third rod took, is a collision with that rod too (its kink gets a particle row); with
+  the tracks (`TrackData`), an event still alone tests each rod at contact without an event for the kink that
+  momentum conservation predicts, −m Δv / m_rod (`probe_kink`), and pairs with the best one that shows it;
 - **particle, partner unknown** (-99): every other event (most partners are untracked black rods);
 - **double wall hits**: wall events of one rod with the same wall closer than `merge_frames` count once.
 
@@ -36,8 +40,10 @@ from tracker.store import KIND_PARTICLE, KIND_WALL, PARTNER_UNKNOWN, Table
 __all__ = [
     "CollisionParams",
     "EVENT_COLUMNS",
+    "TrackData",
     "classify_events",
     "closest_points",
+    "probe_kink",
     "segment_distance",
     "wall_positions",
 ]
@@ -79,6 +85,18 @@ class CollisionParams:
         An event left unpaired whose only candidate pairs are with events already paired to a third rod is
         paired with the best of them as well (that event then stands for two particle collisions, two rows):
         two contacts within `time_tol` frames give one kink.
+    complete_partners : bool
+        Partner completion from the events: an event left without a partner whose rod is pushed away (by
+        `push_cos`) from a rod at contact whose event within `time_tol` a wall or a third rod took is a
+        collision with that rod as well (its kink gets a particle row).
+    complete_significance : float
+        Smallest kink significance (standard errors, the events' optional ``significance`` column) of the lone
+        event for that completion.
+    probe_z : float
+        Partner completion from the tracks (`classify_events(..., tracks=)`): the smallest z of `probe_kink` for
+        the kink a lone event predicts on a rod at contact without an event; 0 turns it off.
+    probe_ratio : float
+        The probed kink's amplitude must lie within [1/probe_ratio, probe_ratio] of the prediction.
     """
 
     wall_tol: float = 2.5e-3
@@ -98,12 +116,15 @@ class CollisionParams:
 
     def __post_init__(self) -> None:
         for name in ("wall_tol", "pair_wall_tol", "contact_tol", "time_tol", "momentum_tol", "merge_frames",
-                     "time_window"):
+                     "time_window", "complete_significance", "probe_z"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"collisions: {name} must be a finite number >= 0, got {v!r}")
         if not (isinstance(self.push_cos, int | float) and -1 <= self.push_cos <= 1):
             raise ValueError(f"collisions: push_cos must be in [-1, 1], got {self.push_cos!r}")
+        if not (isinstance(self.probe_ratio, int | float) and math.isfinite(self.probe_ratio)
+                and self.probe_ratio >= 1):
+            raise ValueError(f"collisions: probe_ratio must be a finite number >= 1, got {self.probe_ratio!r}")
         if not (isinstance(self.wall_angle, int | float) and 0 < self.wall_angle <= 180):
             raise ValueError(f"collisions: wall_angle must be in (0, 180] degrees, got {self.wall_angle!r}")
 

@@ -12,7 +12,9 @@ Per track (rows of ``/rods`` with one particle id ≥ 0):
    level of the unsmoothed ω; its jumps far from a centre kink can be events too (`omega_events`, off);
 4. `tracker.collisions.classify_events` on the events of all tracks: wall / particle and partner. An event
    carries the centre and the *observed* axis at its time (the smoothed axis lags a rod whose rotation
-   changes at the hit; `event_axis_noise`).
+   changes at the hit; `event_axis_noise`), and the tracks themselves for the partner completion
+   (`track_data`: an event without a partner looks for the opposite kink in the measured centres of the rods at
+   contact).
 
 Tracks are independent and fitted in a process pool with ``workers`` > 1 (results in track order, so the
 output does not depend on the number of workers).

@@ -165,7 +165,9 @@ def test_segment_distance_against_sampling():
 
 @pytest.mark.parametrize(("kwargs", "match"), [({"wall_tol": -1.0}, "wall_tol"), ({"time_tol": float("nan")},
                                                "time_tol"), ({"wall_angle": 0.0}, "wall_angle"),
-                                               ({"push_cos": 2.0}, "push_cos")])
+                                               ({"push_cos": 2.0}, "push_cos"), ({"probe_z": -1.0}, "probe_z"),
+                                               ({"probe_ratio": 0.5}, "probe_ratio"),
+                                               ({"complete_significance": float("inf")}, "complete_significance")])
 def test_bad_parameters_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         CollisionParams(**kwargs)
