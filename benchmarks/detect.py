@@ -6,8 +6,9 @@ frames in memory, with the accuracy beside it (tracker.evaluate definitions: rec
 95th percentile endpoint error), on
 
 - rendered 1280 × 960 frames of the mixture preset (96 tracked and 288 black rods, random states, cam1;
-  the renderer's JPEG, saved as PNG so that decoding adds no second compression), detected with the
-  hand palette and ``aspect`` (the truth's ends are the capsules' tips);
+  the renderer's JPEG files, quality 95 as `rodtrack render` writes them: the frames read back are the
+  images `render_view` returns), detected with the hand palette and ``aspect`` (the truth's ends are the
+  capsules' tips);
 - the real frames of ../shared/realdata (when present): a palette learned from frames 500-502 and their
   hand-corrected rods, detection on frames 503-519.
 
@@ -112,7 +113,9 @@ def _rows(name, source, images, numbers, truth, palette, options, repeat, tracke
 
 
 def rendered(n_frames: int, repeat: int, tmp: Path):
-    from simulate.render import random_states, render_view
+    from dataclasses import replace
+
+    from simulate.render import RenderOptions, _encode_jpeg, random_states, render_view
     from simulate.rig import default_rig
     from tracker.config import mixture
 
@@ -121,10 +124,15 @@ def rendered(n_frames: int, repeat: int, tmp: Path):
     folder = tmp / "cam1"
     folder.mkdir()
     images, truths = [], []
+    options = RenderOptions()
     for k in range(n_frames):
-        im, tr = render_view(exp, random_states(exp, seed=100 + k), cam, seed=100 + k, frame=k)
-        cv2.imwrite(str(folder / f"{k:06d}.png"), im)
-        images.append(im)
+        # the renderer's own JPEG file (what `rodtrack render` writes): the frame read back is the image
+        # render_view returns, and the decoding the one the pipeline pays
+        raw, tr = render_view(exp, random_states(exp, seed=100 + k), cam, seed=100 + k, frame=k,
+                              options=replace(options, jpeg_quality=None))
+        data = _encode_jpeg(raw, options.jpeg_quality)
+        (folder / f"{k:06d}.jpg").write_bytes(data)
+        images.append(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
         truths.append(tr)
     truth = Table.concat(truths)
     return _rows("rendered mixture", FrameSource(folder), images, list(range(n_frames)), truth, exp.palette,

@@ -52,7 +52,13 @@ _WORKER: dict[str, Any] = {}
 def _init_worker(palette_dict: dict, options: dict) -> None:
     from detect.color import ColorDetector
 
-    _WORKER["det"] = ColorDetector(Palette.from_dict(palette_dict), **options)
+    # (no cv2.setNumThreads(1) here: in a forked worker it can wait forever on the parent's thread pool)
+    key = (repr(palette_dict), repr(options))
+    inherited = _WORKER.get("inherit")
+    if inherited is not None and inherited[0] == key:
+        _WORKER["det"] = inherited[1]  # forked: the parent's detector (its look-up table and models) is here
+    else:
+        _WORKER["det"] = ColorDetector(Palette.from_dict(palette_dict), **options)
 
 
 def _detect_files(task: list[tuple[int, str]]) -> list[tuple[int, Table]]:
@@ -78,10 +84,22 @@ def _chunks(items: Sequence, n: int) -> list[list]:
     return [list(items[i:i + n]) for i in range(0, len(items), n)]
 
 
+def _chunk_size(n_frames: int, workers: int) -> int:
+    """Frames per task: about four tasks per worker (a short run keeps every worker busy), at most CHUNK
+    (also when the number of frames is unknown, 0).
+    """
+    if n_frames <= 0:
+        return CHUNK
+    return max(1, min(CHUNK, -(-n_frames // (4 * workers))))
+
+
 def _parallel(source: FrameSource, palette: Palette, options: dict, workers: int,
-              scheduler: str | None) -> Iterator[tuple[int, Table]]:
-    """(frame, table) in frame order, computed in worker processes or on a Dask cluster."""
+              scheduler: str | None, detector: Any = None) -> Iterator[tuple[int, Table]]:
+    """(frame, table) in frame order, computed in worker processes or on a Dask cluster (`detector`: this
+    process's detector of `palette` and `options`, which forked workers take over instead of building one).
+    """
     pal = palette.to_dict()
+    chunk = _chunk_size(len(source), workers)
     if scheduler is not None:
         if source.kind != "images":
             raise ValueError("--scheduler: a Dask cluster reads frames itself: give a folder of images, not a video")
@@ -89,7 +107,7 @@ def _parallel(source: FrameSource, palette: Palette, options: dict, workers: int
             from dask.distributed import Client, LocalCluster
         except ImportError as exc:  # pragma: no cover - dask is a dependency of the dev install
             raise ImportError("--scheduler needs dask.distributed: pip install 'rodtrack[dask]'") from exc
-        tasks = _chunks([(n, str(source.file(n))) for n in source.numbers or []], CHUNK)
+        tasks = _chunks([(n, str(source.file(n))) for n in source.numbers or []], chunk)
         if scheduler == "local":
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
             client = Client(cluster)
@@ -110,26 +128,35 @@ def _parallel(source: FrameSource, palette: Palette, options: dict, workers: int
 
     # fork before any reader thread starts; the detector is built once per worker
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(pal, options)) as ex:
-        if source.kind == "images":
-            tasks = _chunks([(n, str(source.file(n))) for n in source.numbers or []], CHUNK)
-            for res in ex.map(_detect_files, tasks):
-                yield from res
-        else:
-            pending = []
-            batch: list[tuple[int, np.ndarray]] = []
-            for n, img in prefetch(source):
-                batch.append((n, img))
-                if len(batch) == CHUNK // 2:
-                    pending.append(ex.submit(_detect_images, batch))
-                    batch = []
-                while len(pending) > 2 * workers:
-                    yield from pending.pop(0).result()
-            if batch:
-                pending.append(ex.submit(_detect_images, batch))
-            for fut in pending:
-                yield from fut.result()
+    if detector is not None and ctx.get_start_method() == "fork":
+        _WORKER["inherit"] = ((repr(pal), repr(options)), detector)
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(pal, options)) as ex:
+            yield from _pool_results(ex, source, chunk, workers)
+    finally:
+        _WORKER.pop("inherit", None)
+
+
+def _pool_results(ex: Any, source: FrameSource, chunk: int, workers: int) -> Iterator[tuple[int, Table]]:
+    if source.kind == "images":
+        tasks = _chunks([(n, str(source.file(n))) for n in source.numbers or []], chunk)
+        for res in ex.map(_detect_files, tasks):
+            yield from res
+        return
+    pending = []
+    batch: list[tuple[int, np.ndarray]] = []
+    for n, img in prefetch(source):
+        batch.append((n, img))
+        if len(batch) == max(1, chunk // 2):
+            pending.append(ex.submit(_detect_images, batch))
+            batch = []
+        while len(pending) > 2 * workers:
+            yield from pending.pop(0).result()
+    if batch:
+        pending.append(ex.submit(_detect_images, batch))
+    for fut in pending:
+        yield from fut.result()
 
 
 def detect_frames(source: FrameSource | str | os.PathLike, *, palette: Palette, workers: int = 1,
@@ -172,7 +199,7 @@ def detect_frames(source: FrameSource | str | os.PathLike, *, palette: Palette, 
             parts.append(with_frame(det(img), n))
             frames.append(n)
     else:
-        for n, t in progress(_parallel(src, palette, options, workers, scheduler), **bar):
+        for n, t in progress(_parallel(src, palette, options, workers, scheduler, det), **bar):
             parts.append(with_frame(t, n))
             frames.append(n)
     params = det.params()

@@ -121,3 +121,15 @@ def test_import_detect_is_light():
             "assert 'numba' not in sys.modules; detect.ColorDetector; assert 'numba' in sys.modules")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_worker_tasks_keep_every_worker_busy():
+    """About four tasks per worker, at most CHUNK frames each (8 frames and 2 workers were one task: one
+    worker did everything)."""
+    from detect.stage import CHUNK, _chunk_size
+
+    assert _chunk_size(8, 2) == 1
+    assert _chunk_size(17, 2) == 3
+    assert _chunk_size(10_000, 2) == CHUNK == 8
+    assert _chunk_size(0, 2) == CHUNK  # a video of unknown length
+    assert _chunk_size(1, 4) == 1
