@@ -539,12 +539,11 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
 def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
     """Best (score, angle, offset, class slot) over `angles` and classes of points at (dx, dy) from the
     search's centre, of class slots `slot` (contiguous arrays gathered once per search); see `_best_line`.
-    `hist` (2 ncls, nbins) int32 must be zero (it is left so), `cum` (nbins + 1,) int64 is scratch.
+    `hist` (ncls, nbins) int32 must be zero (it is left so), `cum` (nbins + 1,) int64 is scratch.
 
     Only bands that hold a point can score above 0: per angle the bins between the lowest and highest
     occupied one (less a band, plus the flanks) are swept, which gives the first maximum of `_scan_full`
-    (angle, class slot, bin order) whenever that maximum is above 0; otherwise `_scan_full` runs. Two
-    angles share one pass over the points (independent histograms: more work in flight).
+    (angle, class slot, bin order) whenever that maximum is above 0; otherwise `_scan_full` runs.
     """
     ncls = bands.shape[0]
     best = -1e18
@@ -557,41 +556,18 @@ def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
     total = np.zeros(ncls, np.int64)
     for i in range(n):
         total[slot[i]] += 1
-    na = angles.shape[0]
-    for ia in range(0, na, 2):
-        a1 = angles[ia]
-        nx1 = -math.sin(a1)
-        ny1 = math.cos(a1)
-        two = ia + 1 < na
-        a2 = angles[ia + 1] if two else a1
-        nx2 = -math.sin(a2)
-        ny2 = math.cos(a2)
-        lo1 = nbins
-        hi1 = -1
-        lo2 = nbins
-        hi2 = -1
-        if two:
-            for i in range(n):
-                s = slot[i]
-                b1 = int(dx[i] * nx1 + dy[i] * ny1 + rmax) + off
-                b2 = int(dx[i] * nx2 + dy[i] * ny2 + rmax) + off
-                hist[s, b1] += 1
-                hist[ncls + s, b2] += 1
-                lo1 = min(lo1, b1)
-                hi1 = max(hi1, b1)
-                lo2 = min(lo2, b2)
-                hi2 = max(hi2, b2)
-        else:
-            for i in range(n):
-                b1 = int(dx[i] * nx1 + dy[i] * ny1 + rmax) + off
-                hist[slot[i], b1] += 1
-                lo1 = min(lo1, b1)
-                hi1 = max(hi1, b1)
-        best, best_a, best_r, best_c = _sweep(hist, 0, lo1, hi1, bands, total, cum, off, rmax, a1,
+    for a in angles:
+        nx = -math.sin(a)
+        ny = math.cos(a)
+        lo = nbins
+        hi = -1
+        for i in range(n):
+            b = int(dx[i] * nx + dy[i] * ny + rmax) + off
+            hist[slot[i], b] += 1
+            lo = min(lo, b)
+            hi = max(hi, b)
+        best, best_a, best_r, best_c = _sweep(hist, 0, lo, hi, bands, total, cum, off, rmax, a,
                                               best, best_a, best_r, best_c)
-        if two:
-            best, best_a, best_r, best_c = _sweep(hist, ncls, lo2, hi2, bands, total, cum, off, rmax, a2,
-                                                  best, best_a, best_r, best_c)
     if best_c < 0 or best <= 0.0:
         fh = np.zeros((ncls, nbins), np.float64)
         fc = np.zeros(nbins + 1, np.float64)
@@ -622,7 +598,7 @@ def _best_line(x, y, cls, sel, cidx, bands):
     y0 = 0.5 * (ymin + ymax)
     rmax = math.hypot(xmax - xmin, ymax - ymin) / 2.0 + 2.0
     nb = int(math.ceil(bands.max()))
-    hist = np.zeros((2 * bands.shape[0], int(2 * rmax) + 1 + 2 * nb + 10), np.int32)
+    hist = np.zeros((bands.shape[0], int(2 * rmax) + 1 + 2 * nb + 10), np.int32)
     cum = np.zeros(hist.shape[1] + 1, np.int64)
     # the coarse pass on a subsample of the points when there are many
     idx = np.nonzero(sel)[0]

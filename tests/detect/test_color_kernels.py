@@ -367,7 +367,7 @@ def test_scan_matches_full_sweep_and_reference():
         nbins = int(2 * rmax) + 1 + 2 * nb + 10
         angles = np.arange(36) * (math.pi / 36)
         dx, dy, slot = x - x0, y - y0, cidx[cls]
-        hist = np.zeros((6, nbins), np.int32)
+        hist = np.zeros((3, nbins), np.int32)
         got = K._scan(dx, dy, slot, bands, angles, rmax, hist, np.zeros(nbins + 1, np.int64))
         assert not hist.any()  # left zero for the next call
         full = K._scan_full(dx, dy, slot, bands, angles, rmax, np.zeros((3, nbins)), np.zeros(nbins + 1))
@@ -377,6 +377,6 @@ def test_scan_matches_full_sweep_and_reference():
         assert got[0] == pytest.approx(ref[0]) and got[2] == pytest.approx(ref[2])
     # no points: the full sweep's answer (no class)
     e = np.zeros(0)
-    got = K._scan(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((6, 40), np.int32),
+    got = K._scan(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((3, 40), np.int32),
                   np.zeros(41, np.int64))
     assert got == K._scan_full(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((3, 40)), np.zeros(41))
