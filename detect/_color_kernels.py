@@ -393,6 +393,115 @@ def _solid(x, y, cx, cy, ux, uy, n):
 
 
 @njit(cache=True, nogil=True)
+def _side_by_side(x, y, cls, cand, lbl, w, a, rho):
+    """The line of one of two rods of class `lbl` lying side by side, where the Hough band (angle `a`,
+    offset `rho` along the normal (-sin a, cos a)) runs diagonally across both (the diagonal of their union
+    holds more pixels than either rod).
+
+    The candidate pixels of the class within 1.5 w of the line are binned along it (1 px): bins whose
+    pixels span 1.7-2.5 w across with at least 1.6 w pixels are two rods wide. When there are at least
+    3 w of them and a common slope fits the lower and the upper edge of those bins to 1 px rms (two
+    straight parallel edges, not the envelope of a crossing), the result is the line w / 2 inside the
+    lower edge (the other rod is found in a later search); otherwise the given line.
+    Returns (angle, offset, whether two rods side by side were found).
+    """
+    nx = -math.sin(a)
+    ny = math.cos(a)
+    ux = math.cos(a)
+    uy = math.sin(a)
+    n = x.shape[0]
+    reach = 1.5 * w
+    tmin = 1e18
+    tmax = -1e18
+    for i in range(n):
+        if cand[i] and cls[i] == lbl and abs(x[i] * nx + y[i] * ny - rho) <= reach:
+            tt = x[i] * ux + y[i] * uy
+            tmin = min(tmin, tt)
+            tmax = max(tmax, tt)
+    if tmax - tmin < 3.0 * w:
+        return a, rho, False
+    nb = int(tmax - tmin) + 1
+    lo = np.full(nb, 1e18)
+    hi = np.full(nb, -1e18)
+    cnt = np.zeros(nb)
+    for i in range(n):
+        if cand[i] and cls[i] == lbl:
+            r = x[i] * nx + y[i] * ny - rho
+            if abs(r) <= reach:
+                b = min(int(x[i] * ux + y[i] * uy - tmin), nb - 1)
+                lo[b] = min(lo[b], r)
+                hi[b] = max(hi[b], r)
+                cnt[b] += 1.0
+    m = 0
+    st = 0.0
+    sl = 0.0
+    sh = 0.0
+    for b in range(nb):
+        span = hi[b] - lo[b] + 1.0
+        if cnt[b] >= 1.6 * w and span >= 1.7 * w and span <= 2.5 * w:
+            m += 1
+            st += b
+            sl += lo[b]
+            sh += hi[b]
+    if m < 3.0 * w:
+        return a, rho, False
+    tm = st / m
+    lm = sl / m
+    hm = sh / m
+    stt = 0.0
+    stl = 0.0
+    for b in range(nb):
+        span = hi[b] - lo[b] + 1.0
+        if cnt[b] >= 1.6 * w and span >= 1.7 * w and span <= 2.5 * w:
+            stt += (b - tm) * (b - tm)
+            stl += (b - tm) * (lo[b] - lm) + (b - tm) * (hi[b] - hm)
+    s = stl / (2.0 * stt)
+    res = 0.0
+    for b in range(nb):
+        span = hi[b] - lo[b] + 1.0
+        if cnt[b] >= 1.6 * w and span >= 1.7 * w and span <= 2.5 * w:
+            e1 = lo[b] - lm - s * (b - tm)
+            e2 = hi[b] - hm - s * (b - tm)
+            res += e1 * e1 + e2 * e2
+    if res / (2 * m) > 1.0:
+        return a, rho, False
+    # the lower rod's centre line: r = lm - 0.5 + w / 2 + s (t - tm - tmin - 0.5) in the band's frame
+    t0 = tmin + tm + 0.5
+    r0 = lm - 0.5 + w / 2.0
+    px = t0 * ux + (rho + r0) * nx
+    py = t0 * uy + (rho + r0) * ny
+    a2 = a + math.atan(s)
+    return a2, px * -math.sin(a2) + py * math.cos(a2), True
+
+
+@njit(cache=True, nogil=True)
+def _trim_tails(t, order, bs, be, w, own):
+    """Drop the tails of a run (pixels `order[bs:be]`, sorted by `t`, px along the line) where the band runs
+    on along the edge of another rod of its class lying beside it (`_side_by_side`): 3 px or more at
+    an end whose 1 px bins hold fewer than w / 2 pixels. A rod's own round end thins over 1-2 px only.
+    """
+    t0 = t[order[bs]]
+    nb = int(t[order[be - 1]] - t0) + 1
+    cnt = np.zeros(nb)
+    for k in range(bs, be):
+        cnt[min(int(t[order[k]] - t0), nb - 1)] += 1.0
+    first = 0
+    while first < nb and cnt[first] < 0.5 * w:
+        first += 1
+    last = nb - 1
+    while last >= 0 and cnt[last] < 0.5 * w:
+        last -= 1
+    if last < first:
+        return
+    lo_cut = t0 + first if first >= 3 else -1e18
+    hi_cut = t0 + last + 1 if nb - 1 - last >= 3 else 1e18
+    for k in range(bs, be):
+        tk = t[order[k]]
+        if tk < lo_cut or tk >= hi_cut:
+            own[order[k]] = False
+
+
+@njit(cache=True, nogil=True)
 def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len, min_area, min_len, max_seg,
                   max_extent, max_gap, out):
     """Decompose one foreground component (pixels of any class) into straight rods of tracked classes.
@@ -483,6 +592,9 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
             break
         lbl = slot_label[slot]
         w = bands[slot]
+        beside = False
+        if max_width_of_label[lbl] <= 0.0:
+            a, rho, beside = _side_by_side(x, y, cls, cand, lbl, w, a, rho)
         nx = -math.sin(a)
         ny = math.cos(a)
         for i in range(n):
@@ -545,6 +657,8 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
         own[:] = False
         for k in range(bs, be):
             own[order[k]] = True
+        if beside:
+            _trim_tails(t, order, bs, be, w, own)
         cx, cy, ux, uy, vpar, vperp, cnt = _pca(x, y, own)
         if cnt < 2:
             break
@@ -607,6 +721,120 @@ def fit_components(start, xs, ys, labels, width_of_label, max_width_of_label, ma
             rows[m, 10] = split
             m += 1
     return rows[:m]
+
+
+#: Smallest sine of the angle between two rods of one component that `trim_junctions` treats as a V (8°).
+JUNCTION_SIN = math.sin(math.radians(8.0))
+
+
+@njit(cache=True, nogil=True)
+def _class_share(labels, lbl, px, py, dx, dy, s0, s1):
+    """Share of the points (px, py) + s (dx, dy), s = s0, s0 + 1, ... < s1, whose pixel is of class `lbl`."""
+    k = 0
+    hit = 0
+    s = s0
+    while s < s1:
+        k += 1
+        if _label_at(labels, px + s * dx, py + s * dy) == lbl:
+            hit += 1
+        s += 1.0
+    return hit / k if k > 0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def trim_junctions(rows, labels, width_of_label):
+    """Ends of two rods of one class that meet in a V (an apex), in place.
+
+    rows : (M, 11) float64 `fit_components` rows (cx, cy, ux, uy, t0, t1, ..., class, component, decomposed).
+    labels : (H, W) uint8 pixel classes; width_of_label : (256,) expected width per class, px.
+
+    The Hough band of the first arm found runs on past the apex through the other arm's pixels (and uses
+    them up, so the other arm starts late). For two rods of one class in one decomposed component at 8° or
+    more whose centre lines meet within (w + 2) / sin φ + 1 px of one end of each (how far the band of one
+    holds pixels of the other), at most a quarter of its length and 3 w, with P the meeting point: an end
+    that runs past P by 2 px or more is cut at P when the other arm explains what lies past P (points
+    w / 2 - 1 to the side of the end's centre line away from the other arm, farther than w / 2 + 1 from
+    the other arm's centre line, are background at 70 % or more of them, or there are none); an end short
+    of P is moved to P when the class covers 80 % of its centre line up to P. Another class past P (an
+    occluder) keeps the end.
+    """
+    m = rows.shape[0]
+    for i in range(m):
+        if rows[i, 10] < 0.5:
+            continue
+        for j in range(i + 1, m):
+            if rows[j, 9] != rows[i, 9] or rows[j, 8] != rows[i, 8]:
+                continue
+            lbl = int(rows[i, 8])
+            w = max(width_of_label[lbl], 2.0)
+            uxi, uyi = rows[i, 2], rows[i, 3]
+            uxj, uyj = rows[j, 2], rows[j, 3]
+            sin = uxi * uyj - uyi * uxj
+            if abs(sin) < JUNCTION_SIN:
+                continue
+            # c_i + s u_i = c_j + r u_j
+            dx = rows[j, 0] - rows[i, 0]
+            dy = rows[j, 1] - rows[i, 1]
+            si = (dx * uyj - dy * uxj) / sin
+            sj = (dx * uyi - dy * uxi) / sin
+            reach = (w + 2.0) / abs(sin) + 1.0
+            ok = True
+            near = np.zeros(2, np.int64)
+            for q in range(2):
+                k = i if q == 0 else j
+                sp = si if q == 0 else sj
+                t0, t1 = rows[k, 4], rows[k, 5]
+                e = 5 if abs(t1 - sp) <= abs(sp - t0) else 4
+                near[q] = e
+                if abs(rows[k, e] - sp) > min(reach, 0.25 * (t1 - t0), 3.0 * w):
+                    ok = False
+            if not ok:
+                continue
+            px = rows[i, 0] + si * uxi
+            py = rows[i, 1] + si * uyi
+            new = np.empty(2)
+            for q in range(2):
+                k = i if q == 0 else j
+                o = j if q == 0 else i
+                sp = si if q == 0 else sj
+                e = near[q]
+                ux, uy = rows[k, 2], rows[k, 3]
+                sg = 1.0 if e == 5 else -1.0  # the direction of the near end along u
+                past = sg * (rows[k, e] - sp)
+                new[q] = rows[k, e]
+                if past >= 2.0:
+                    # the other arm, from P towards its far end
+                    eo = near[1 - q]
+                    so = 1.0 if eo == 5 else -1.0
+                    ax = -so * rows[o, 2]
+                    ay = -so * rows[o, 3]
+                    # this rod's normal pointing away from the other arm
+                    nx, ny = -uy, ux
+                    if nx * ax + ny * ay > 0:
+                        nx, ny = -nx, -ny
+                    # samples where the other arm is not (more than w / 2 + 1 from its centre line)
+                    off = w / 2.0 - 1.0
+                    cnt = 0
+                    hit = 0
+                    st = 1.0
+                    while st < past - 0.5:
+                        qx = px + off * nx + st * sg * ux
+                        qy = py + off * ny + st * sg * uy
+                        if abs(-(qx - rows[o, 0]) * rows[o, 3] + (qy - rows[o, 1]) * rows[o, 2]) > w / 2.0 + 1.0:
+                            cnt += 1
+                            if _label_at(labels, qx, qy) != 0:
+                                hit += 1
+                        st += 1.0
+                    if hit <= 0.3 * cnt:
+                        new[q] = sp
+                elif past <= -1.0:
+                    share = _class_share(labels, lbl, rows[k, 0] + rows[k, e] * ux, rows[k, 1] + rows[k, e] * uy,
+                                         sg * ux, sg * uy, 0.5, -past)
+                    if share >= 0.8:
+                        new[q] = sp
+            rows[i, near[0]] = new[0]
+            rows[j, near[1]] = new[1]
+
 
 
 @njit(cache=True, nogil=True)

@@ -81,6 +81,65 @@ def _pca(x: np.ndarray, y: np.ndarray, sel: np.ndarray):
     return cx, cy, math.cos(ang), math.sin(ang), l1, l2, n
 
 
+def trim_junctions(rows: np.ndarray, labels: np.ndarray, width_of_label: np.ndarray) -> np.ndarray:
+    """`_color_kernels.trim_junctions`: returns the rows with the ends moved (a copy)."""
+    rows = rows.copy()
+    m = len(rows)
+    for i in range(m):
+        if rows[i, 10] < 0.5:
+            continue
+        for j in range(i + 1, m):
+            if rows[j, 9] != rows[i, 9] or rows[j, 8] != rows[i, 8]:
+                continue
+            lbl = int(rows[i, 8])
+            w = max(float(width_of_label[lbl]), 2.0)
+            ui, uj = rows[i, 2:4], rows[j, 2:4]
+            sin = ui[0] * uj[1] - ui[1] * uj[0]
+            if abs(sin) < math.sin(math.radians(8.0)):
+                continue
+            d = rows[j, 0:2] - rows[i, 0:2]
+            s_at = ((d[0] * uj[1] - d[1] * uj[0]) / sin, (d[0] * ui[1] - d[1] * ui[0]) / sin)
+            reach = (w + 2.0) / abs(sin) + 1.0
+            near = []
+            for k, sp in zip((i, j), s_at, strict=True):
+                t0, t1 = rows[k, 4], rows[k, 5]
+                near.append(5 if abs(t1 - sp) <= abs(sp - t0) else 4)
+            if any(abs(rows[k, e] - sp) > min(reach, 0.25 * (rows[k, 5] - rows[k, 4]), 3.0 * w)
+                   for k, e, sp in zip((i, j), near, s_at, strict=True)):
+                continue
+            p = rows[i, 0:2] + s_at[0] * ui
+            new = []
+            for q, (k, o) in enumerate(((i, j), (j, i))):
+                sp, e = s_at[q], near[q]
+                u = rows[k, 2:4]
+                sg = 1.0 if e == 5 else -1.0
+                past = sg * (rows[k, e] - sp)
+                val = rows[k, e]
+                if past >= 2.0:
+                    so = 1.0 if near[1 - q] == 5 else -1.0
+                    arm = -so * rows[o, 2:4]
+                    nrm = np.array([-u[1], u[0]])
+                    if nrm @ arm > 0:
+                        nrm = -nrm
+                    st = np.arange(1.0, past - 0.5, 1.0)
+                    pts = p + (w / 2.0 - 1.0) * nrm + st[:, None] * sg * u
+                    dist = np.abs(-(pts[:, 0] - rows[o, 0]) * rows[o, 3] + (pts[:, 1] - rows[o, 1]) * rows[o, 2])
+                    far = pts[dist > w / 2.0 + 1.0]
+                    hit = int(np.sum(_label_at(labels, far[:, 0], far[:, 1]) != 0))
+                    if hit <= 0.3 * len(far):
+                        val = sp
+                elif past <= -1.0:
+                    st = np.arange(0.5, -past, 1.0)
+                    pts = rows[k, 0:2] + rows[k, e] * u + st[:, None] * sg * u
+                    share = np.mean(_label_at(labels, pts[:, 0], pts[:, 1]) == lbl) if len(st) else 0.0
+                    if share >= 0.8:
+                        val = sp
+                new.append(val)
+            rows[i, near[0]] = new[0]
+            rows[j, near[1]] = new[1]
+    return rows
+
+
 def component_shapes(start: np.ndarray, xs: np.ndarray, ys: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """`_color_kernels.component_shapes`."""
     out = np.empty((len(start) - 1, 5))
@@ -161,6 +220,57 @@ def _best_line(x, y, cls, sel, cidx, bands):
     return s, a, r + x0 * nx + y0 * ny, c
 
 
+def _side_by_side(x, y, cls, cand, lbl, w, a, rho):
+    """`_color_kernels._side_by_side`: returns (angle, offset, found)."""
+    nx, ny, ux, uy = -math.sin(a), math.cos(a), math.cos(a), math.sin(a)
+    r = x * nx + y * ny - rho
+    sel = cand & (cls == lbl) & (np.abs(r) <= 1.5 * w)
+    if not np.any(sel):
+        return a, rho, False
+    t = x[sel] * ux + y[sel] * uy
+    r = r[sel]
+    tmin = t.min()
+    if t.max() - tmin < 3.0 * w:
+        return a, rho, False
+    nb = int(t.max() - tmin) + 1
+    b = np.minimum((t - tmin).astype(np.int64), nb - 1)
+    lo = np.full(nb, 1e18)
+    hi = np.full(nb, -1e18)
+    np.minimum.at(lo, b, r)
+    np.maximum.at(hi, b, r)
+    cnt = np.bincount(b, minlength=nb).astype(float)
+    span = hi - lo + 1.0
+    dbl = np.flatnonzero((cnt >= 1.6 * w) & (span >= 1.7 * w) & (span <= 2.5 * w))
+    if len(dbl) < 3.0 * w:
+        return a, rho, False
+    tb = dbl.astype(float)
+    tm, lm, hm = _seqsum(tb) / len(dbl), _seqsum(lo[dbl]) / len(dbl), _seqsum(hi[dbl]) / len(dbl)
+    s = _seqsum((tb - tm) * (lo[dbl] - lm) + (tb - tm) * (hi[dbl] - hm)) / (2.0 * _seqsum((tb - tm) ** 2))
+    e1 = lo[dbl] - lm - s * (tb - tm)
+    e2 = hi[dbl] - hm - s * (tb - tm)
+    if _seqsum(e1 * e1 + e2 * e2) / (2 * len(dbl)) > 1.0:
+        return a, rho, False
+    t0 = tmin + tm + 0.5
+    r0 = lm - 0.5 + w / 2.0
+    px = t0 * ux + (rho + r0) * nx
+    py = t0 * uy + (rho + r0) * ny
+    a2 = a + math.atan(s)
+    return a2, px * -math.sin(a2) + py * math.cos(a2), True
+
+
+def _trim_tails(tt, w):
+    """`_color_kernels._trim_tails` on the sorted positions `tt` of a run: the mask of pixels kept."""
+    nb = int(tt[-1] - tt[0]) + 1
+    cnt = np.bincount(np.minimum((tt - tt[0]).astype(np.int64), nb - 1), minlength=nb)
+    solid = np.flatnonzero(cnt >= 0.5 * w)
+    if len(solid) == 0:
+        return np.ones(len(tt), bool)
+    first, last = solid[0], solid[-1]
+    lo_cut = tt[0] + first if first >= 3 else -1e18
+    hi_cut = tt[0] + last + 1 if nb - 1 - last >= 3 else 1e18
+    return (tt >= lo_cut) & (tt < hi_cut)
+
+
 def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len, min_area, min_len, max_seg,
                   max_extent, max_gap):
     """`_color_kernels.fit_component`: returns (rows (k, 9), decomposed flag)."""
@@ -216,6 +326,9 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
             break
         lbl = int(present[slot])
         w = float(bands[slot])
+        beside = False
+        if max_width_of_label[lbl] <= 0.0:
+            a, rho, beside = _side_by_side(x, y, cls, cand, lbl, w, a, rho)
         nx, ny = -math.sin(a), math.cos(a)
         own = cand & (cls == lbl) & (np.abs(x * nx + y * ny - rho) <= w / 2.0 + 0.5)
         cx, cy, ux, uy, _, vperp, cnt = _pca(x, y, own)
@@ -248,7 +361,10 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
         ends = np.r_[np.flatnonzero(brk) + 1, len(order)]
         best = int(np.argmax(ends - starts))  # the first longest run
         own = np.zeros(n, bool)
-        own[order[starts[best]:ends[best]]] = True
+        run = order[starts[best]:ends[best]]
+        if beside:
+            run = run[_trim_tails(t[run], w)]
+        own[run] = True
         cx, cy, ux, uy, _, vperp, cnt = _pca(x, y, own)
         if cnt < 2:
             break

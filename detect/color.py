@@ -322,6 +322,7 @@ class ColorDetector:
         rows = _k.fit_components(start, xs, ys, labels, fit_widths, fit_widths * self._multi,
                                  float(max_len or 0.0), 8, 3.0,
                                  MAX_SEGMENTS, 3.0 * max_len if max_len else 400.0, max_gap)
+        _k.trim_junctions(rows, labels, fit_widths)
         lab = rows[:, 8].astype(np.int64)
         c = rows[:, 0:2]
         u = rows[:, 2:4]

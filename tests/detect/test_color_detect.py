@@ -103,12 +103,10 @@ SCENES = {
     "occlusion_near_end": ([(3, 1, 0, 5, 0, 0), (8, 2, 3.5, -5, 0, 55)], 1.0),
     # a blue rod in front whose end lies on a black rod behind it: the end is not carried into the black rod
     "end_on_top": ([(2, 1, 0, -5, 0, 0), (8, 2, 4.2, 5, 0, 90)], 0.5),
-}
-KNOWN_SHORT = {
-    # two red rods touching in a V (the ends meet at 20 degrees): one comes out with a wrong end
-    "touching_v": [(0, 1, -4.9, 0, 0, 10), (0, 1, 4.9, 0, 0, -10)],
-    # two red rods side by side (0.85 mm apart, touching along 7 mm): merged into one
-    "side_by_side": [(0, 1, 0, 0, 0, 5), (0, 1, 2.5, 0, 0.85, 5)],
+    # two red rods touching in a V (the ends meet at 20 degrees): both end at the apex
+    "touching_v": ([(0, 1, -4.9, 0, 0, 10), (0, 1, 4.9, 0, 0, -10)], 1.0),
+    # two red rods side by side (0.85 mm apart, touching along 7 mm): two rods, not one across both
+    "side_by_side": ([(0, 1, 0, 0, 0, 5), (0, 1, 2.5, 0, 0.85, 5)], 1.0),
 }
 
 
@@ -141,15 +139,6 @@ def test_dedicated_scene(name, exp, detector):
     err = _matched(truth, det, tracked)
     assert len(err) == n_truth
     assert err.max() <= tol
-
-
-@pytest.mark.parametrize("name", list(KNOWN_SHORT))
-@pytest.mark.xfail(strict=True, reason="known shortfall of the colour detector (docs/detection.md)")
-def test_dedicated_scene_known_shortfall(name, exp, detector):
-    image, truth = _scene(exp, KNOWN_SHORT[name])
-    det = detector(image)
-    err = _matched(truth, det, [0])
-    assert len(det) == 2 and len(err) == 2 and err.max() <= 1.0
 
 
 # ---- API --------------------------------------------------------------------------------------------------

@@ -80,6 +80,9 @@ SCENES = {
     "v_shape": [(1, 20, 20, 80, 100, 7), (1, 140, 30, 80, 100, 7)],
     "side_by_side": [(1, 20, 50, 140, 50, 7), (1, 20, 57, 140, 57, 7)],
     "collinear": [(1, 5, 60, 75, 60, 7), (1, 76, 60, 150, 60, 7)],
+    # two rods meeting end to end at 40° (a kink), and two overlapping side by side, shifted along
+    "kink": [(1, 5, 85, 80, 58, 7), (1, 80, 58, 155, 85, 7)],
+    "beside_shifted": [(1, 10, 60, 110, 52, 7), (1, 40, 66, 140, 58, 7)],
     "thick_shared": [(4, 20, 60, 140, 70, 13)],
 }
 
@@ -119,6 +122,7 @@ def _near(p1, p2, q1, q2, tol):
 
 @pytest.mark.parametrize("name,expected", [
     ("single", 1), ("cross_same", 2), ("v_shape", 2), ("side_by_side", 2), ("thick_shared", 1),
+    ("kink", 2), ("beside_shifted", 2),
 ])
 def test_fit_components_finds_the_drawn_rods(name, expected):
     """Crossing, V and side-by-side rods of one class come out one by one; a thick rod of a colour that holds
@@ -131,6 +135,7 @@ def test_fit_components_finds_the_drawn_rods(name, expected):
     wmax[4] = 2.2 * 7.0
     _, start, xs, ys = K.label_components(labels, width > 0, 8, False)
     rows = K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0)
+    K.trim_junctions(rows, labels, width)
     rows = rows[rows[:, 6] >= 100]  # the rods, not stray pixels
     assert len(rows) == expected
     p1, p2 = _ends(rows)
@@ -138,6 +143,33 @@ def test_fit_components_finds_the_drawn_rods(name, expected):
         # cv2 draws the line's end caps square-ish: the extent reaches about w/2 past each end
         truth = np.array([x1, y1]), np.array([x2, y2])
         assert any(_near(*truth, a, b, w / 2 + 2.0) for a, b in zip(p1, p2, strict=True))
+
+
+@pytest.mark.parametrize("name", ["v_shape", "kink", "cross_same", "beside_shifted"])
+def test_trim_junctions_matches_reference_and_meets_at_the_apex(name):
+    """Two arms of a V (or a kink) end where their centre lines meet; crossing rods keep their ends."""
+    labels = _scene(rods=SCENES[name], seed=3)
+    width = np.zeros(256)
+    width[[1, 2, 4]] = 7.0
+    wmax = np.zeros(256)
+    _, start, xs, ys = K.label_components(labels, width > 0, 8, False)
+    rows = K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0)
+    before = rows.copy()
+    ref = R.trim_junctions(rows, labels, width)
+    K.trim_junctions(rows, labels, width)
+    np.testing.assert_allclose(rows, ref, rtol=0, atol=1e-9)
+    big = rows[:, 6] >= 100
+    p1, p2 = _ends(rows[big])
+    if name in ("v_shape", "kink"):
+        apex = np.array(SCENES[name][0][3:5], float)
+        near = [min(np.linalg.norm(a - apex), np.linalg.norm(b - apex)) for a, b in zip(p1, p2, strict=True)]
+        assert len(near) == 2 and max(near) <= 2.0
+        # without the trimming one arm ran on past the apex or stopped short of it
+        q1, q2 = _ends(before[big])
+        was = [min(np.linalg.norm(a - apex), np.linalg.norm(b - apex)) for a, b in zip(q1, q2, strict=True)]
+        assert max(was) > 4.0
+    else:
+        np.testing.assert_array_equal(rows[:, 4:6], before[:, 4:6])
 
 
 def test_component_shapes_matches_reference():
