@@ -752,9 +752,11 @@ def trim_junctions(rows, labels, width_of_label):
     them up, so the other arm starts late). For two rods of one class in one decomposed component at 8° or
     more whose centre lines meet within (w + 2) / sin φ + 1 px of one end of each (how far the band of one
     holds pixels of the other), at most a quarter of its length and 3 w, with P the meeting point: an end
-    that runs past P by 2 px or more is cut at P when the other arm explains what lies past P (points
-    w / 2 - 1 to the side of the end's centre line away from the other arm, farther than w / 2 + 1 from
-    the other arm's centre line, are background at 70 % or more of them, or there are none); an end short
+    that runs past P beyond the other arm's far edge (by more than w / (2 sin φ) + 1 px, at least 2 px;
+    an end within the other arm's band may be a tip hidden under it) is cut at P when the other arm
+    explains what lies past P (points w / 2 - 1 to the side of the end's centre line away from the other
+    arm, farther than w / 2 + 1 from the other arm's centre line, are background at 70 % or more of them,
+    or there are none); an end short
     of P is moved to P when the class covers 80 % of its centre line up to P. Another class past P (an
     occluder) keeps the end.
     """
@@ -802,7 +804,7 @@ def trim_junctions(rows, labels, width_of_label):
                 sg = 1.0 if e == 5 else -1.0  # the direction of the near end along u
                 past = sg * (rows[k, e] - sp)
                 new[q] = rows[k, e]
-                if past >= 2.0:
+                if past >= max(2.0, 0.5 * w / abs(sin) + 1.0):
                     # the other arm, from P towards its far end
                     eo = near[1 - q]
                     so = 1.0 if eo == 5 else -1.0

@@ -115,7 +115,7 @@ def trim_junctions(rows: np.ndarray, labels: np.ndarray, width_of_label: np.ndar
                 sg = 1.0 if e == 5 else -1.0
                 past = sg * (rows[k, e] - sp)
                 val = rows[k, e]
-                if past >= 2.0:
+                if past >= max(2.0, 0.5 * w / abs(sin) + 1.0):
                     so = 1.0 if near[1 - q] == 5 else -1.0
                     arm = -so * rows[o, 2:4]
                     nrm = np.array([-u[1], u[0]])
