@@ -270,7 +270,7 @@ def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
                 if inside <= best:
                     continue
                 side = (cum[j] - cum[j - flank]) + (cum[j + nb + flank] - cum[j + nb])
-                sc = inside - 0.5 * side
+                sc = inside - 1.0 * side
                 if sc > best:
                     best = sc
                     best_a = a
@@ -283,7 +283,7 @@ def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
 def _best_line(x, y, cls, sel, cidx, bands):
     """Hough search, coarse (5°, on at most ~800 points) then fine (0.5°), over the selected points of each
     class: the line and
-    class whose band (width ``bands[class slot]`` px) holds the most points of that class, less half its
+    class whose band (width ``bands[class slot]`` px) holds the most points of that class, less its
     points in the 2 px flanks on either side (so that a band does not straddle two parallel rods).
 
     Returns (score, angle of the line, offset along its normal (-sin a, cos a), class slot).

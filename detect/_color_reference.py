@@ -190,7 +190,7 @@ def _scan(x, y, cls, idx, cidx, bands, angles, x0, y0, rmax, nbins):
             continue
         inside = cum[:, c, j + nb] - cum[:, c, j]
         side = (cum[:, c, j] - cum[:, c, j - flank]) + (cum[:, c, j + nb + flank] - cum[:, c, j + nb])
-        score[:, c, j] = inside - 0.5 * side
+        score[:, c, j] = inside - 1.0 * side
     k = int(np.argmax(score))
     ia, c, j = np.unravel_index(k, score.shape)
     if not np.isfinite(score[ia, c, j]):

@@ -80,8 +80,8 @@ SCENES = {
     "v_shape": [(1, 20, 20, 80, 100, 7), (1, 140, 30, 80, 100, 7)],
     "side_by_side": [(1, 20, 50, 140, 50, 7), (1, 20, 57, 140, 57, 7)],
     "collinear": [(1, 5, 60, 75, 60, 7), (1, 76, 60, 150, 60, 7)],
-    # two rods meeting end to end at 40° (a kink), and two overlapping side by side, shifted along
-    "kink": [(1, 5, 85, 80, 58, 7), (1, 80, 58, 155, 85, 7)],
+    # two rods meeting end to end at 50° (a kink), and two overlapping side by side, shifted along
+    "kink": [(1, 5, 93, 80, 58, 7), (1, 80, 58, 155, 93, 7)],
     "beside_shifted": [(1, 10, 60, 110, 52, 7), (1, 40, 66, 140, 58, 7)],
     "thick_shared": [(4, 20, 60, 140, 70, 13)],
 }
