@@ -36,7 +36,7 @@ def test_mixture_frames_recall_precision_and_endpoint_error(mixture_result, exp)
     truth, det = mixture_result
     m = detection_metrics(truth, det, tracked=exp.palette.tracked)
     assert m.n_truth >= 170  # two frames of 96 tracked rods, most of them visible
-    # measured: recall 0.85, precision 0.83, median 1.38 px, p95 4.5 px
+    # measured: recall 0.84, precision 0.82, median 1.34 px, p95 4.3 px
     assert m.recall >= 0.75
     assert m.precision >= 0.72
     assert m.err_median <= 1.8
@@ -73,7 +73,7 @@ def test_thin_and_thick_rods_told_apart_by_width(mixture_result, exp):
     assert 11.5 < np.median(thick_w) < 15.5
     thr = np.sqrt(np.median(thin_w) * np.median(thick_w))
     correct = (np.sum(thin_w < thr) + np.sum(thick_w >= thr)) / (len(thin_w) + len(thick_w))
-    assert correct >= 0.95  # measured 0.974
+    assert correct >= 0.95  # measured 0.967
 
 
 # ---- dedicated scenes ------------------------------------------------------------------------------------

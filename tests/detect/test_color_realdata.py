@@ -46,7 +46,7 @@ def test_learned_palette_on_real_frames(tmp_path):
         found.append(Table({"frame": np.full(len(t), n, np.int32), **t.columns}))
     m = detection_metrics(_hand_rods(palette, set(src.numbers)), Table.concat(found))
     assert m.n_truth == 17 * 200
-    # measured: recall 0.79, precision 0.80, median 1.66 px (the issue asks for 0.95, 0.95, 1.5 px)
+    # measured: recall 0.80, precision 0.80, median 1.66 px (the issue asks for 0.95, 0.95, 1.5 px)
     assert m.recall >= 0.76
     assert m.precision >= 0.76
     assert m.err_median <= 1.85
