@@ -151,7 +151,7 @@ class ColorDetector:
 
     def __init__(self, palette: Palette, *, min_length: float = 12.0, max_length: float | None = None,
                  width: float | None = None, expected: int | None = None,
-                 roi: Sequence[Sequence[float]] | None = None, min_score: float = 0.25, refine: bool = True,
+                 roi: Sequence[Sequence[float]] | None = None, min_score: float = 0.4, refine: bool = True,
                  bits: int = 5, max_mahalanobis: float | None = None,
                  aspect: float | Sequence[float] | None = None, hidden: float = 0.5):
         if not isinstance(palette, Palette):
@@ -580,7 +580,7 @@ def _cached_detector(palette_json: str, options: str) -> ColorDetector:
 
 def detect_rods(image: np.ndarray, *, palette: Palette, min_length: float = 12.0, max_length: float | None = None,
                 width: float | None = None, expected: int | None = None,
-                roi: Sequence[Sequence[float]] | None = None, min_score: float = 0.25, refine: bool = True,
+                roi: Sequence[Sequence[float]] | None = None, min_score: float = 0.4, refine: bool = True,
                 bits: int = 5) -> Table:
     """Detect the rods of the palette's tracked colours in one image.
 

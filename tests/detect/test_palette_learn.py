@@ -28,7 +28,7 @@ def test_learned_palette_detects_about_as_well_as_the_hand_palette(learned, mixt
         det = ColorDetector(pal, aspect=aspect_ratios(exp))
         res[name] = detection_metrics(truth, stack([det(im) for im, _ in mixture_frames]),
                                       tracked=exp.palette.tracked)
-    # measured: hand 0.84 / 0.82 / 1.34 px, learned 0.78 / 0.75 / 1.16 px (recall / precision / median): the
+    # measured: hand 0.84 / 0.82 / 1.34 px, learned 0.77 / 0.76 / 1.16 px (recall / precision / median): the
     # learned palette falls 6-7 points short of the hand one here (docs/detection.md)
     assert res["learned"].recall >= res["hand"].recall - 0.10
     assert res["learned"].precision >= res["hand"].precision - 0.10
