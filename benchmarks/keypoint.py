@@ -4,8 +4,10 @@ Renders held-out frames of the mixture preset (the "test" seed stream, never use
 detector: the best-of-N frames per second (wall clock, one process) and the accuracy of
 `tracker.evaluate.detection_metrics` on the same frames (recall, precision, median and 95th-percentile
 endpoint error of the matched rods, px). The keypoint detector is timed with 1 and 2 torch threads and with
-batches of 1 and 4 frames, its network alone too. The reference row (sorting 2·10⁶ floats with numpy) is
-measured in the same run: on a shared machine compare ratios to it, not absolute times.
+batches of 1 and 4 frames, its network alone too, and (1 thread, batch 1) without the image refinement of
+the centre line and with the earlier decoding (ends snapped within 6 px to end peaks >= 0.3, no
+refinement). The reference row (sorting 2·10⁶ floats with numpy) is measured in the same run: on a shared
+machine compare ratios to it, not absolute times.
 
 Usage:  python benchmarks/keypoint.py [--frames 4] [--repeat 3] [--model detect/keypoint/model_v1.pt]
 """
@@ -94,6 +96,22 @@ def main(argv: list[str] | None = None) -> int:
                          f"err median {m.err_median:.2f} px  p95 {m.err_p95:.2f} px"))
         t = best_of(lambda: run_network(batch[:1], model=model, device="cpu"), args.repeat)
         rows.append((f"  network alone, {threads} thread(s), 1 frame", t, ""))
+        if threads == 1:
+            # the decoding before issue 11's second round: ends snapped within 6 px to end peaks >= 0.3, no
+            # refinement of the centre line on the image
+            for name, kw in (("  without the image refinement", {"refine": False}),
+                             ("  earlier decoding (snap 6 px/0.3, no refinement)",
+                              {"refine": False, "snap_radius": 6.0, "end_threshold": 0.3})):
+                holder = {}
+
+                def run(holder=holder, kw=kw):
+                    holder["dets"] = detect_frames_keypoint(images, palette=exp.palette, model=model, device="cpu",
+                                                            batch_size=1, **kw)
+
+                t = tuple(v / n for v in best_of(run, args.repeat))
+                m = metrics(frames, holder["dets"], tracked)
+                rows.append((name, t, f"recall {m.recall:.3f}  precision {m.precision:.3f}  "
+                                      f"err median {m.err_median:.2f} px  p95 {m.err_p95:.2f} px"))
     torch.set_num_threads(old_threads)
 
     detect_rods(images[0], palette=exp.palette)  # compile and tabulate once

@@ -39,13 +39,13 @@ def test_shipped_model_is_small_and_knows_black_rods():
 
 
 #: What the shipped model measured on these frames (docs/keypoint.md), less a margin: a worse model fails.
-FLOOR_RECALL = 0.55
-FLOOR_PRECISION = 0.5
-CEIL_ERR_MEDIAN = 2.1  # px
-FLOOR_BLACK_RECALL = 0.72
+FLOOR_RECALL = 0.63
+FLOOR_PRECISION = 0.6
+CEIL_ERR_MEDIAN = 1.6  # px
+FLOOR_BLACK_RECALL = 0.78
 #: What the decoding defaults gained on these frames (docs/keypoint.md), less a margin.
-GAIN_RECALL = 0.03
-GAIN_ERR_MEDIAN = 0.15  # px
+GAIN_RECALL = 0.015
+GAIN_ERR_MEDIAN = 0.1  # px
 
 
 def _metrics(heldout):
@@ -64,7 +64,7 @@ def test_shipped_model_on_held_out_frames(heldout):
     assert metrics.err_median <= CEIL_ERR_MEDIAN, metrics
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped model, trained about an hour on a shared CPU, falls short of "
+@pytest.mark.xfail(strict=True, reason="the shipped model, trained about 2.5 hours on a shared CPU, falls short of "
                                        "the issue's targets (docs/keypoint.md, Shortfalls)")
 def test_issue_targets_on_held_out_frames(heldout):
     metrics = _metrics(heldout)
