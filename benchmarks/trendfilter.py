@@ -1,14 +1,16 @@
 """Speed of the trend filter: cvxpy + Clarabel against the fast numba solvers, and the whole fit stage.
 
 Rows (CPU time of this process, median of repeats, the cvxpy and fast calls of a row interleaved so that both
-see the same load; the machine is shared, so compare rows of one run; the fit-stage rows give wall time and,
-for one worker, the CPU time of this process, i.e. the wall time on an idle core):
+see the same load, the garbage collector run before each call and off during it; the machine is shared, so
+compare rows of one run; the fit-stage rows give wall time and, for one worker, the CPU time of this process,
+i.e. the wall time on an idle core):
 
 1. one solve of the weighted vector l1 trend filter on a 900-frame 3D trajectory (noise units, λ = 8):
    cvxpy + Clarabel (problem compiled once, then re-solved), the fast active-set solver, and the full-size
    interior-point kernel; with the relative objective gap to cvxpy and whether the kink sets agree;
 2. a whole reweighted fit (`fit_trend`: noise estimate, reweighting until the kinks are stable, polishing)
-   of the same trajectory, cvxpy against fast;
+   of the same trajectory, cvxpy against fast, in ``--rounds`` rounds of ``--repeats`` interleaved calls: the
+   table gives the medians of all calls, the line below it the speed-up of each round and their range;
 3. the fit stage (`tracker.fit.fit_rods`: centre + angular velocity + collisions) of 96 tracked rods over
    920 frames (a 9.2 s drop at 100 fps), wall-clock, with 1 and 2 worker processes.
 
@@ -16,12 +18,13 @@ The trajectories are piecewise-linear stand-ins with rotation (constant ω betwe
 noise and a kink every ~12 frames (every ~4 frames during the first 2 s, the excitation); ``--dem FILE``
 times row 3 on the tracked rods of a simulated experiment file (truth states turned into noisy /rods).
 
-Run: ``python benchmarks/trendfilter.py [--repeats N] [--dem sim.h5]``.
+Run: ``python benchmarks/trendfilter.py [--repeats N] [--rounds R] [--dem sim.h5 | --no-stage]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import statistics
 import sys
@@ -132,16 +135,52 @@ def cpu(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
+def cpu_samples(fns, repeats: int) -> tuple[list[list[float]], list[object]]:
+    """CPU times of several functions called in turn each repeat (a, b, a, b, ...), so that all see the same
+    load; the garbage collector runs before each call and is off during it (cvxpy leaves many objects, whose
+    collection would otherwise land in whichever call comes next). Returns the times and the last results.
+    """
+    times: list[list[float]] = [[] for _ in fns]
+    outs: list[object] = [None] * len(fns)
+    enabled = gc.isenabled()
+    try:
+        for _ in range(repeats):
+            for i, fn in enumerate(fns):
+                gc.collect()
+                gc.disable()
+                t0 = time.process_time()
+                outs[i] = fn()
+                times[i].append(time.process_time() - t0)
+                gc.enable()
+    finally:
+        if enabled:
+            gc.enable()
+        else:
+            gc.disable()
+    return times, outs
+
+
 def cpu_interleaved(fns, repeats: int) -> list[tuple[float, object]]:
-    """`cpu` of several functions, called in turn each repeat (median CPU time and last result of each)."""
-    times = [[] for _ in fns]
-    outs = [None] * len(fns)
-    for _ in range(repeats):
-        for i, fn in enumerate(fns):
-            t0 = time.process_time()
-            outs[i] = fn()
-            times[i].append(time.process_time() - t0)
+    """`cpu` of several functions, interleaved (`cpu_samples`): median CPU time and last result of each."""
+    times, outs = cpu_samples(fns, repeats)
     return [(statistics.median(t), o) for t, o in zip(times, outs, strict=True)]
+
+
+def ratio_rounds(slow, fast, rounds: int, repeats: int) -> tuple[list[float], list[float], list[float], tuple]:
+    """Speed-up of `fast` over `slow` in `rounds` rounds of `repeats` interleaved calls each: per round the
+    ratio of the median CPU times, all the samples of both (for the pooled medians) and their last results.
+    """
+    ratios: list[float] = []
+    ts: list[float] = []
+    tf_: list[float] = []
+    out: tuple = (None, None)
+    for _ in range(rounds):
+        (a, b), outs = cpu_samples([slow, fast], repeats)
+        out = (outs[0], outs[1])
+        ratios.append(statistics.median(a) / statistics.median(b))
+        ts += a
+        tf_ += b
+    return ratios, ts, tf_, out
 
 
 def wall(fn) -> tuple[float, object]:
@@ -161,7 +200,10 @@ def wall_cpu(fn) -> tuple[float, float, object]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rounds of --repeats interleaved calls for the reweighted-fit ratio (its spread)")
     ap.add_argument("--dem", default=None, help="simulated experiment file for the fit-stage row")
+    ap.add_argument("--no-stage", action="store_true", help="skip the fit-stage rows")
     args = ap.parse_args(argv)
 
     # ---- one 900-frame trajectory, in noise units
@@ -193,26 +235,32 @@ def main(argv=None) -> int:
 
     # ---- the whole reweighted fit
     # interleaved (cvxpy, fast, cvxpy, fast, ...) so that both see the same load on a shared machine
-    (t_fit_cvx, fc), (t_fit_fast, ff) = cpu_interleaved(
-        [lambda: tf.fit_trend(y, kink_cost=lam, solver="cvxpy"), lambda: tf.fit_trend(y, kink_cost=lam, solver="fast")],
-        args.repeats)
+    ratios, s_cvx, s_fast, (fc, ff) = ratio_rounds(lambda: tf.fit_trend(y, kink_cost=lam, solver="cvxpy"),
+                                             lambda: tf.fit_trend(y, kink_cost=lam, solver="fast"),
+                                             max(args.rounds, 1), args.repeats)
+    t_fit_cvx, t_fit_fast = statistics.median(s_cvx), statistics.median(s_fast)
     same_fit = np.array_equal(fc.raw_kinks, ff.raw_kinks) and np.allclose(fc.knots, ff.knots, atol=1e-6)
 
     # ---- the fit stage on a drop
-    if args.dem:
+    stage = None
+    if args.no_stage:
+        pass
+    elif args.dem:
         rods, exp = dem_rods(args.dem)
         label = f"DEM file {os.path.basename(args.dem)}"
     else:
         exp = mixture()
         rods = standin_rods(96, 920)
         label = "stand-ins"
-    n_tracks = len(np.unique(rods["particle"]))
-    n_frames = int(rods["frame"].max() - rods["frame"].min() + 1)
-    fit_rods(rods.select(rods["particle"] == rods["particle"][0]), exp)   # warm the kernels
-    t_stage1, c_stage1, (fit1, coll1) = wall_cpu(lambda: fit_rods(rods, exp, workers=1))
-    t_stage2, (fit2, coll2) = wall(lambda: fit_rods(rods, exp, workers=2))
-    same_workers = (np.array_equal(fit1["velocity"], fit2["velocity"])
-                    and np.array_equal(coll1["frame"], coll2["frame"]))
+    if not args.no_stage:
+        n_tracks = len(np.unique(rods["particle"]))
+        n_frames = int(rods["frame"].max() - rods["frame"].min() + 1)
+        fit_rods(rods.select(rods["particle"] == rods["particle"][0]), exp)   # warm the kernels
+        t_stage1, c_stage1, (fit1, coll1) = wall_cpu(lambda: fit_rods(rods, exp, workers=1))
+        t_stage2, (fit2, coll2) = wall(lambda: fit_rods(rods, exp, workers=2))
+        same_workers = (np.array_equal(fit1["velocity"], fit2["velocity"])
+                        and np.array_equal(coll1["frame"], coll2["frame"]))
+        stage = (label, n_tracks, n_frames, t_stage1, c_stage1, len(coll1), t_stage2, len(coll2), same_workers)
 
     print(f"trend filter benchmark (CPU time per call, median of {args.repeats}; cvxpy {t_first_cvx * 1e3:.0f} ms "
           f"for its first call, which compiles the DPP problem)")
@@ -224,13 +272,21 @@ def main(argv=None) -> int:
     print(f"| one solve, 900 × 3, interior point (full size) | {t_cvx * 1e3:.1f} ms | {t_ip * 1e3:.2f} ms | "
           f"{t_cvx / t_ip:.0f}× | {gap_i:+.1e} | {same_i} |")
     print(f"| reweighted fit, 900 × 3 ({ff.iterations} iterations, {len(ff.knots)} kinks) | "
-          f"{t_fit_cvx * 1e3:.0f} ms | {t_fit_fast * 1e3:.1f} ms | {t_fit_cvx / t_fit_fast:.0f}× | — | {same_fit} |")
+          f"{t_fit_cvx * 1e3:.0f} ms | {t_fit_fast * 1e3:.1f} ms | {t_fit_cvx / t_fit_fast:.1f}× | — | {same_fit} |")
     print()
-    print(f"| fit stage ({label}: {n_tracks} rods × {n_frames} frames) | wall time | CPU time | collisions |")
-    print("| --- | --- | --- | --- |")
-    print(f"| --workers 1 | {t_stage1:.2f} s | {c_stage1:.2f} s | {len(coll1)} |")
-    print(f"| --workers 2 | {t_stage2:.2f} s | — | {len(coll2)} (identical output: {same_workers}) |")
+    rr = sorted(ratios)
+    print(f"reweighted-fit speed-up per round ({len(ratios)} rounds of {args.repeats} interleaved calls, ratio of "
+          f"the medians): {' '.join(f'{r:.1f}' for r in ratios)}; median {statistics.median(rr):.1f}×, "
+          f"range {rr[0]:.1f}–{rr[-1]:.1f}×; fast {min(s_fast) * 1e3:.1f}–{max(s_fast) * 1e3:.1f} ms, "
+          f"cvxpy {min(s_cvx) * 1e3:.0f}–{max(s_cvx) * 1e3:.0f} ms")
     print()
+    if stage is not None:
+        label, n_tracks, n_frames, t_stage1, c_stage1, n1, t_stage2, n2, same_workers = stage
+        print(f"| fit stage ({label}: {n_tracks} rods × {n_frames} frames) | wall time | CPU time | collisions |")
+        print("| --- | --- | --- | --- |")
+        print(f"| --workers 1 | {t_stage1:.2f} s | {c_stage1:.2f} s | {n1} |")
+        print(f"| --workers 2 | {t_stage2:.2f} s | — | {n2} (identical output: {same_workers}) |")
+        print()
     print(f"(load average while running: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     return 0
 
