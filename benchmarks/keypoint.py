@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             # the decoding before issue 11's second round: ends snapped within 6 px to end peaks >= 0.3, no
             # refinement of the centre line on the image
             for name, kw in (("  without the image refinement", {"refine": False}),
-                             ("  earlier decoding (snap 6 px/0.3, no refinement)",
+                             ("  earlier decoding (6 px, 0.3, unrefined)",
                               {"refine": False, "snap_radius": 6.0, "end_threshold": 0.3})):
                 holder = {}
 
