@@ -9,7 +9,7 @@ cell); the image pins the centre line down. For each rod (numpy, all rods of a f
    `min_contrast` (0–255 units) from the background is left alone.
 2. **Profiles**: at `stations` points along the rod (20 % … 80 % of its length) the share f of the rod colour
    in the image (the projection of each colour on the line from the background to the rod colour, clipped
-   to [0, 1]) across the rod, ± (w/2 + 4) px; its centroid is the rod's centre line there. A profile counts
+   to [0, 1]) across the rod, ± (w/2 + `margin`, 6) px; its centroid is the centre line there. A profile counts
    only when it is clean: f below 0.25 at both ends (no other object beside the rod), above 0.5 in its
    middle (the rod is there), its area sum(f) ds between 0.5 and 1.6 widths.
 3. **Line**: the offsets of the clean profiles (at least 2) are fitted by a straight line along the rod
@@ -92,6 +92,8 @@ def refine_axis(image: np.ndarray, p1: np.ndarray, p2: np.ndarray, width: np.nda
         Profiles across each rod.
     min_contrast : float
         Least distance between the rod's colour and the background's, 0–255 units.
+    margin : float
+        Reach of the profiles beyond the rod's half width, px.
     background : ndarray, optional
         `local_background(image)`, when the caller has it.
 
