@@ -11,6 +11,8 @@ i.e. the wall time on an idle core):
 2. a whole reweighted fit (`fit_trend`: noise estimate, reweighting until the kinks are stable, polishing)
    of the same trajectory, cvxpy against fast, in ``--rounds`` rounds of ``--repeats`` interleaved calls: the
    table gives the medians of all calls, the line below it the speed-up of each round and their range;
+   ``--seeds N`` adds the fit of the stand-in trajectories of seeds 2 … N (the speed-up depends on the
+   trajectory: the active set's restricted problems fall back to the interior point more often on some);
 3. the fit stage (`tracker.fit.fit_rods`: centre + angular velocity + collisions) of 96 tracked rods over
    920 frames (a 9.2 s drop at 100 fps), wall-clock, with 1 and 2 worker processes.
 
@@ -18,7 +20,7 @@ The trajectories are piecewise-linear stand-ins with rotation (constant ω betwe
 noise and a kink every ~12 frames (every ~4 frames during the first 2 s, the excitation); ``--dem FILE``
 times row 3 on the tracked rods of a simulated experiment file (truth states turned into noisy /rods).
 
-Run: ``python benchmarks/trendfilter.py [--repeats N] [--rounds R] [--dem sim.h5 | --no-stage]``.
+Run: ``python benchmarks/trendfilter.py [--repeats N] [--rounds R] [--seeds N] [--dem sim.h5 | --no-stage]``.
 """
 
 from __future__ import annotations
@@ -204,6 +206,8 @@ def main(argv=None) -> int:
                     help="rounds of --repeats interleaved calls for the reweighted-fit ratio (its spread)")
     ap.add_argument("--dem", default=None, help="simulated experiment file for the fit-stage row")
     ap.add_argument("--no-stage", action="store_true", help="skip the fit-stage rows")
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="also time the reweighted fit on stand-in trajectories of seeds 2 … N (one round each)")
     args = ap.parse_args(argv)
 
     # ---- one 900-frame trajectory, in noise units
@@ -240,6 +244,16 @@ def main(argv=None) -> int:
                                              max(args.rounds, 1), args.repeats)
     t_fit_cvx, t_fit_fast = statistics.median(s_cvx), statistics.median(s_fast)
     same_fit = np.array_equal(fc.raw_kinks, ff.raw_kinks) and np.allclose(fc.knots, ff.knots, atol=1e-6)
+
+    # ---- the same on other stand-in trajectories (the ratio depends on the trajectory)
+    per_seed = []
+    for seed in range(2, args.seeds + 1):
+        _, q1, q2, _ = standin_track(900, seed)
+        ys = (q1 + q2) / 2
+        (a, b), (gc_, gf) = cpu_samples([lambda ys=ys: tf.fit_trend(ys, kink_cost=lam, solver="cvxpy"),
+                                         lambda ys=ys: tf.fit_trend(ys, kink_cost=lam, solver="fast")], args.repeats)
+        same = np.array_equal(gc_.raw_kinks, gf.raw_kinks) and np.allclose(gc_.knots, gf.knots, atol=1e-6)
+        per_seed.append((seed, statistics.median(a), statistics.median(b), same))
 
     # ---- the fit stage on a drop
     stage = None
@@ -280,6 +294,15 @@ def main(argv=None) -> int:
           f"range {rr[0]:.1f}–{rr[-1]:.1f}×; fast {min(s_fast) * 1e3:.1f}–{max(s_fast) * 1e3:.1f} ms, "
           f"cvxpy {min(s_cvx) * 1e3:.0f}–{max(s_cvx) * 1e3:.0f} ms")
     print()
+    if per_seed:
+        print("| reweighted fit, other stand-in trajectory | cvxpy + Clarabel | fast | speed-up | same kinks |")
+        print("| --- | --- | --- | --- | --- |")
+        for seed, a, b, same in per_seed:
+            print(f"| seed {seed} | {a * 1e3:.0f} ms | {b * 1e3:.1f} ms | {a / b:.1f}× | {same} |")
+        rs = [t_fit_cvx / t_fit_fast] + [a / b for _, a, b, _ in per_seed]
+        print(f"(speed-up over seeds 1 … {args.seeds}: median {statistics.median(rs):.1f}×, "
+              f"range {min(rs):.1f}–{max(rs):.1f}×)")
+        print()
     if stage is not None:
         label, n_tracks, n_frames, t_stage1, c_stage1, n1, t_stage2, n2, same_workers = stage
         print(f"| fit stage ({label}: {n_tracks} rods × {n_frames} frames) | wall time | CPU time | collisions |")
