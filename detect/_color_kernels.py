@@ -380,29 +380,7 @@ def ridge_values(dt, floor):
     """Values of the distance transform `dt` (H, W) float32 on its ridge: pixels at least `floor` deep that
     no 8-neighbour inside the image exceeds, in raster order (float32).
     """
-    h, w = dt.shape
-    out = np.empty(h * w, np.float32)
-    k = 0
-    for y in range(h):
-        for x in range(w):
-            v = dt[y, x]
-            if v < floor:
-                continue
-            top = True
-            for dy in range(-1, 2):
-                yy = y + dy
-                if yy < 0 or yy >= h:
-                    continue
-                for dx in range(-1, 2):
-                    xx = x + dx
-                    if xx < 0 or xx >= w:
-                        continue
-                    if dt[yy, xx] > v:
-                        top = False
-            if top:
-                out[k] = v
-                k += 1
-    return out[:k].copy()
+    return ridge_values_of(dt, np.zeros(dt.shape, np.int32), 0, floor)
 
 
 # --------------------------------------------------------------------------------------------------------
