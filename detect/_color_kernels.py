@@ -435,49 +435,6 @@ def _pca(x, y, sel):
     return cx, cy, math.cos(ang), math.sin(ang), l1, l2, n
 
 
-@njit(cache=True, nogil=True)
-def _scan_full(dx, dy, slot, bands, angles, rmax, hist, cum):
-    """`_scan` over every bin (the first maximum in the order angle, class slot, bin, also when no band
-    scores above 0); `hist` (float64 here) is left as it is.
-    """
-    ncls = bands.shape[0]
-    flank = 2
-    best = -1e18
-    best_a = 0.0
-    best_r = 0.0
-    best_c = -1
-    nbins = hist.shape[1]
-    off = 4 + int(math.ceil(bands.max()))
-    for a in angles:
-        nx = -math.sin(a)
-        ny = math.cos(a)
-        hist[:, :] = 0.0
-        for i in range(dx.shape[0]):
-            r = dx[i] * nx + dy[i] * ny + rmax
-            hist[slot[i], int(r) + off] += 1.0
-        for c in range(ncls):
-            nb = int(math.ceil(bands[c]))
-            if nb <= 0:
-                continue
-            cum[0] = 0.0
-            for j in range(nbins):
-                cum[j + 1] = cum[j] + hist[c, j]
-            if cum[nbins] <= best:
-                continue
-            for j in range(flank, nbins - nb - flank + 1):
-                inside = cum[j + nb] - cum[j]
-                if inside <= best:
-                    continue
-                side = (cum[j] - cum[j - flank]) + (cum[j + nb + flank] - cum[j + nb])
-                sc = inside - FLANK_PENALTY * side
-                if sc > best:
-                    best = sc
-                    best_a = a
-                    best_r = (j - off) + nb / 2.0 - rmax
-                    best_c = c
-    return best, best_a, best_r, best_c
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c):
     """The band sweep of `_scan` at one angle whose histogram is rows row0 .. row0 + ncls of `hist`."""
@@ -517,14 +474,11 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
 
 
 @njit(cache=True, nogil=True)
-def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
+def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
     """Best (score, angle, offset, class slot) over `angles` and classes of points at (dx, dy) from the
-    search's centre, of class slots `slot` (contiguous arrays gathered once per search); see `_best_line`.
+    search's centre, the first maximum in the order angle, class slot, bin: over every bin when `full`, else
+    per angle over the bins between the lowest and highest occupied one (less a band, plus the flanks).
     `hist` (ncls, nbins) int32 must be zero (it is left so), `cum` (nbins + 1,) int64 is scratch.
-
-    Only bands that hold a point can score above 0: per angle the bins between the lowest and highest
-    occupied one (less a band, plus the flanks) are swept, which gives the first maximum of `_scan_full`
-    (angle, class slot, bin order) whenever that maximum is above 0; otherwise `_scan_full` runs.
     """
     ncls = bands.shape[0]
     best = -1e18
@@ -547,12 +501,26 @@ def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
             hist[slot[i], b] += 1
             lo = min(lo, b)
             hi = max(hi, b)
+        if full:
+            lo = 0
+            hi = nbins - 1
         best, best_a, best_r, best_c = _sweep(hist, 0, lo, hi, bands, total, cum, off, rmax, a,
                                               best, best_a, best_r, best_c)
+    return best, best_a, best_r, best_c
+
+
+@njit(cache=True, nogil=True)
+def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
+    """Best (score, angle, offset, class slot) over `angles` and classes of points at (dx, dy) from the
+    search's centre, of class slots `slot` (contiguous arrays gathered once per search); see `_best_line`.
+    `hist` (ncls, nbins) int32 must be zero (it is left so), `cum` (nbins + 1,) int64 is scratch.
+
+    Only bands that hold a point can score above 0, so the occupied bins are swept first; that gives the
+    first maximum of the sweep over every bin whenever it is above 0, otherwise the full sweep runs.
+    """
+    best, best_a, best_r, best_c = _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, False)
     if best_c < 0 or best <= 0.0:
-        fh = np.zeros((ncls, nbins), np.float64)
-        fc = np.zeros(nbins + 1, np.float64)
-        return _scan_full(dx, dy, slot, bands, angles, rmax, fh, fc)
+        return _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, True)
     return best, best_a, best_r, best_c
 
 

@@ -403,7 +403,8 @@ def test_scan_matches_full_sweep_and_reference():
         hist = np.zeros((3, nbins), np.int32)
         got = K._scan(dx, dy, slot, bands, angles, rmax, hist, np.zeros(nbins + 1, np.int64))
         assert not hist.any()  # left zero for the next call
-        full = K._scan_full(dx, dy, slot, bands, angles, rmax, np.zeros((3, nbins)), np.zeros(nbins + 1))
+        full = K._scan_bins(dx, dy, slot, bands, angles, rmax, np.zeros((3, nbins), np.int32),
+                            np.zeros(nbins + 1, np.int64), True)
         ref = R._scan(x, y, cls, idx, cidx, bands, angles, x0, y0, rmax, nbins)
         assert got == full
         assert got[3] == ref[3] and got[1] == ref[1]
@@ -412,4 +413,5 @@ def test_scan_matches_full_sweep_and_reference():
     e = np.zeros(0)
     got = K._scan(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((3, 40), np.int32),
                   np.zeros(41, np.int64))
-    assert got == K._scan_full(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((3, 40)), np.zeros(41))
+    assert got == K._scan_bins(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((3, 40), np.int32),
+                               np.zeros(41, np.int64), True)
