@@ -14,6 +14,7 @@ TorchScript-based exporter (``dynamo=False``), which needs the ``onnx`` package 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import warnings
@@ -54,6 +55,14 @@ def _example(shape: tuple[int, int, int]) -> torch.Tensor:
     return torch.rand((n, 3, h, w), generator=g) * 255.0
 
 
+@contextlib.contextmanager
+def _quiet_jit():
+    """torch.jit's tracing, saving and loading announce their deprecation; the archives work as they are."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning, message=r".*torch\.jit.*")
+        yield
+
+
 def _atomic(path: Path, write) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -87,13 +96,11 @@ def export_torchscript(model: str | os.PathLike | KeypointModel | None, path: st
     net = fuse_batchnorm(km.net)
     x = _example(example_shape)
     meta = json.dumps(metadata(km))
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=DeprecationWarning, message=r".*torch\.jit.*")
+    with torch.no_grad(), _quiet_jit():
         traced = torch.jit.freeze(torch.jit.trace(net, x))
 
     def write(tmp: Path) -> None:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", category=DeprecationWarning, message=r".*torch\.jit.*")
+        with _quiet_jit():
             torch.jit.save(traced, str(tmp), _extra_files={METADATA_NAME: meta})
 
     return _atomic(Path(path), write)
@@ -105,8 +112,7 @@ def load_torchscript(path: str | os.PathLike) -> tuple[torch.jit.ScriptModule, d
     if not p.is_file():
         raise FileNotFoundError(f"{p}: TorchScript file not found")
     extra = {METADATA_NAME: ""}
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=DeprecationWarning, message=r".*torch\.jit.*")
+    with _quiet_jit():
         try:
             module = torch.jit.load(str(p), map_location="cpu", _extra_files=extra)
         except RuntimeError as e:
