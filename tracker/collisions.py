@@ -97,6 +97,14 @@ class CollisionParams:
         the kink a lone event predicts on a rod at contact without an event; 0 turns it off.
     probe_ratio : float
         The probed kink's amplitude must lie within [1/probe_ratio, probe_ratio] of the prediction.
+    complete_contact_tol : float
+        Largest surface gap, m, at which the completion (from the events and from the tracks) looks for the rod a
+        lone event is pushed away from (the pairs use `contact_tol`).
+    wall_probe_gain : float
+        Wall probe (needs the tracks): a rod at contact (`contact_tol`) with a wall event's rod, without an event
+        of its own within `time_tol`, whose measured centre shows a kink of any direction pointing away from the
+        wall rod (`push_cos`) with a χ² gain ≥ this (noise units, 3 degrees of freedom, time within ±1 frame) was
+        hit by it: both get a particle row. 0 turns it off.
     """
 
     wall_tol: float = 2.5e-3
@@ -113,10 +121,12 @@ class CollisionParams:
     probe_z: float = 1.5
     complete_significance: float = 4.0
     probe_ratio: float = 4.0
+    complete_contact_tol: float = 2.0e-3
+    wall_probe_gain: float = 9.0
 
     def __post_init__(self) -> None:
-        for name in ("wall_tol", "pair_wall_tol", "contact_tol", "time_tol", "momentum_tol", "merge_frames",
-                     "time_window", "complete_significance", "probe_z"):
+        for name in ("wall_tol", "pair_wall_tol", "contact_tol", "complete_contact_tol", "time_tol", "momentum_tol",
+                     "merge_frames", "time_window", "complete_significance", "probe_z", "wall_probe_gain"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"collisions: {name} must be a finite number >= 0, got {v!r}")
@@ -335,6 +345,36 @@ def probe_kink(tr: TrackData, t0: float, dv: np.ndarray, *, fps: float, half_wid
     return best
 
 
+def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0, window: float = 10.0,
+               min_frames: int = 8) -> tuple[float, np.ndarray, float]:
+    """`probe_kink` without a predicted direction: the largest χ² gain (noise units, 3 degrees of freedom) of
+    a kink of free 3D velocity change at τ within t0 ± half_width, that velocity change (m/s) and τ.
+    """
+    ok = np.all(np.isfinite(tr.observed), axis=1)
+    left = max([k for k in tr.knots if k < t0], default=-np.inf)
+    right = min([k for k in tr.knots if k > t0], default=np.inf)
+    f = tr.frames.astype(np.float64)
+    sel = ok & (f > max(left, t0 - window)) & (f < min(right, t0 + window))
+    best = (0.0, np.zeros(3), float(t0))
+    if sel.sum() < min_frames:
+        return best
+    ts = f[sel]
+    Y = tr.observed[sel] / tr.noise
+    for tau in np.arange(max(t0 - half_width, ts[2]), min(t0 + half_width, ts[-3]) + 1e-9, 0.25):
+        u = ts - tau
+        h = np.maximum(u, 0.0)
+        A = np.column_stack([np.ones_like(u), u])
+        ht = h - A @ np.linalg.solve(A.T @ A, A.T @ h)
+        hh = float(ht @ ht)
+        if hh <= 1e-12:
+            continue
+        proj = ht @ Y
+        g = float(proj @ proj) / hh
+        if g > best[0]:
+            best = (g, proj / hh * tr.noise * fps, float(tau))
+    return best
+
+
 def _track_grid(tracks: Mapping[int, TrackData]):
     """Fitted centres and axes of all tracks on one frame grid (NaN outside a track)."""
     ids = np.array(sorted(tracks), dtype=np.int64)
@@ -413,15 +453,22 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     tm = 0.5 * (frame[ei] + frame[ej])
     ci_, cj_ = _centres_at(cen, vel, dv, frame, ei, tm, experiment.fps), _centres_at(cen, vel, dv, frame, ej, tm,
                                                                                    experiment.fps)
-    reach = half_seg[ei] + half_seg[ej] + (dia[ei] + dia[ej]) / 2 + prm.contact_tol
+    wide_tol = max(prm.contact_tol, prm.complete_contact_tol)
+    reach = half_seg[ei] + half_seg[ej] + (dia[ei] + dia[ej]) / 2 + wide_tol
     near = np.linalg.norm(ci_ - cj_, axis=1) <= reach
     ei, ej, ci_, cj_ = ei[near], ej[near], ci_[near], cj_[near]
     c1, c2 = closest_points(ci_ - half_seg[ei, None] * ax[ei], ci_ + half_seg[ei, None] * ax[ei],
                             cj_ - half_seg[ej, None] * ax[ej], cj_ + half_seg[ej, None] * ax[ej])
     dist = np.linalg.norm(c1 - c2, axis=1)
-    touch = dist - (dia[ei] + dia[ej]) / 2 <= prm.contact_tol
-    ei, ej, c1, c2, dist = ei[touch], ej[touch], c1[touch], c2[touch], dist[touch]
+    # the completion below looks a little farther than the pairs (complete_contact_tol)
+    near_w = dist - (dia[ei] + dia[ej]) / 2 <= wide_tol
+    ei, ej, c1, c2, dist = ei[near_w], ej[near_w], c1[near_w], c2[near_w], dist[near_w]
     gap_ = dist - (dia[ei] + dia[ej]) / 2
+    wei, wej, wgap = ei, ej, gap_
+    with np.errstate(invalid="ignore", divide="ignore"):
+        wnrm = np.where(dist[:, None] > 0, (c1 - c2) / dist[:, None], 0.0)
+    touch = gap_ <= prm.contact_tol
+    ei, ej, c1, c2, dist, gap_ = ei[touch], ej[touch], c1[touch], c2[touch], dist[touch], gap_[touch]
     pi, pj = mass[ei, None] * dv[ei], mass[ej, None] * dv[ej]
     big = np.maximum(np.maximum(np.linalg.norm(pi, axis=1), np.linalg.norm(pj, axis=1)), 1e-300)
     res = np.linalg.norm(pi + pj, axis=1) / big
@@ -498,19 +545,19 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     # has an event of its own within time_tol, already taken by a wall or by a third rod (one kink of that rod
     # stands for both contacts): the contact is a collision of the two, and that kink gets a particle row
     comp_i, comp_p = [], []
-    if prm.complete_partners and len(ei):
+    if prm.complete_partners and len(wei):
         lone = np.zeros(n, bool)
         lone[free[w == 0]] = True
         dvn_ = np.maximum(np.linalg.norm(dv, axis=1), 1e-300)
         best: dict[int, tuple[float, int]] = {}
-        for b_, a_, sgn in ((ei, ej, 1.0), (ej, ei, -1.0)):
-            # nrm points from ej to ei: sgn · nrm points from a_ to b_
-            away = sgn * np.sum(dv[b_] * nrm, axis=1) >= prm.push_cos * dvn_[b_]
+        for b_, a_, sgn in ((wei, wej, 1.0), (wej, wei, -1.0)):
+            # wnrm points from wej to wei: sgn · wnrm points from a_ to b_
+            away = sgn * np.sum(dv[b_] * wnrm, axis=1) >= prm.push_cos * dvn_[b_]
             taken = (kind[a_] == KIND_WALL) | (paired[a_] & (partner[a_] != part[b_]))
             for q in np.flatnonzero(lone[b_] & away & taken & ~lone[a_] & (signif[b_] >= prm.complete_significance)):
                 b, a = int(b_[q]), int(a_[q])
-                if b not in best or gap_[q] < best[b][0]:
-                    best[b] = (float(gap_[q]), a)
+                if b not in best or wgap[q] < best[b][0]:
+                    best[b] = (float(wgap[q]), a)
         for b, (_, a) in sorted(best.items()):
             partner[b] = part[a]
             paired[b] = True
@@ -521,6 +568,13 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     for b, a_id, tau in probe_rows:
         partner[b] = a_id
         paired[b] = True
+    if prm.wall_probe_gain > 0:
+        wall_rows = _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg,
+                                    np.flatnonzero(kind == KIND_WALL), free=True)
+        for b, a_id, tau in wall_rows:
+            comp_i.append(int(b))
+            comp_p.append(a_id)
+        probe_rows = probe_rows + wall_rows
 
     # ---- a rod hit by a tracked rod while it touches a wall: the wall event too (the velocity change is the
     # sum of both impulses, so only its sign along the wall normal is asked for)
@@ -569,7 +623,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     return Table(cols)
 
 
-def _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg, lone):
+def _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg, lone, free=False):
     """Partner completion on the tracks: for each event in `lone` (particle, no partner), the rod at contact
     (at the event time, fitted centre and axis) from which the event's rod is pushed away, that has no event
     within time_tol, and whose measured centre shows a kink along −m Δv / m_rod with z ≥ probe_z and an
@@ -604,15 +658,21 @@ def _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia
         with np.errstate(invalid="ignore", divide="ignore"):
             nab = np.where(d[:, None] > 0, (c2 - c1) / d[:, None], 0.0)      # from the track's rod to b's
         dvb = float(np.linalg.norm(dv[b]))
-        away = nab @ dv[b] >= prm.push_cos * dvb
+        away = nab @ dv[b] >= prm.push_cos * dvb if not free else np.ones(len(r), bool)
         best = None
-        for q in np.flatnonzero((gap <= prm.contact_tol) & away):
+        for q in np.flatnonzero((gap <= (prm.contact_tol if free else prm.complete_contact_tol)) & away):
             a_id = int(ids[r[q]])
             fa = ev_frames.get(a_id)
             if fa is not None and len(fa) and np.min(np.abs(fa - tb)) <= prm.time_tol:
                 continue
             tr = tracks[a_id]
             if tb < tr.frames[0] + 2 or tb > tr.frames[-1] - 2:
+                continue
+            if free:
+                g, dva, tau = _free_kink(tr, tb, fps=experiment.fps)
+                if g >= prm.wall_probe_gain and -nab[q] @ dva >= prm.push_cos * np.linalg.norm(dva) \
+                        and (best is None or g > best[0]):
+                    best = (g, a_id, tau)
                 continue
             pred = -mass[b] * dv[b] / mass_t[r[q]]
             z, s_, tau = probe_kink(tr, tb, pred, fps=experiment.fps)

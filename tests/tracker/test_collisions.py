@@ -167,7 +167,9 @@ def test_segment_distance_against_sampling():
                                                "time_tol"), ({"wall_angle": 0.0}, "wall_angle"),
                                                ({"push_cos": 2.0}, "push_cos"), ({"probe_z": -1.0}, "probe_z"),
                                                ({"probe_ratio": 0.5}, "probe_ratio"),
-                                               ({"complete_significance": float("inf")}, "complete_significance")])
+                                               ({"complete_significance": float("inf")}, "complete_significance"),
+                                               ({"complete_contact_tol": -1e-3}, "complete_contact_tol"),
+                                               ({"wall_probe_gain": float("nan")}, "wall_probe_gain")])
 def test_bad_parameters_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         CollisionParams(**kwargs)
@@ -331,3 +333,68 @@ def test_partner_completion_from_the_tracks():
     toward = events([(2, 120.0, -dv2, [0.0, 0.0, 0.0011], [0, 1, 0], 1)])
     rod1_up = _track(kink=120.3, dv=dv2, center=(-0.01, 0.0, 0.0))
     assert classify_events(toward, static(), tracks={1: rod1_up, **other})["partner"].tolist() == [PARTNER_UNKNOWN]
+
+
+def test_free_kink_finds_a_kink_of_any_direction():
+    """`_free_kink` (the wall probe's test, no predicted direction): a kink of 20 mm/s at frame 120.4 against
+    0.1 mm of noise gives a χ² gain far above the default `wall_probe_gain` 9 with its velocity change within
+    2 mm/s per axis and its time within half a frame; without a kink the gain (the largest over 9 correlated
+    χ²(3) values) reaches 9 on at most 3 % of the noise draws; a window with too few frames gives 0."""
+    from tracker.collisions import _free_kink
+
+    dv = np.array([0.0, 0.0, 0.02])
+    g, dva, tau = _free_kink(_track(kink=120.4, dv=dv), 120.0, fps=EXP.fps)
+    assert g > 100 and abs(tau - 120.4) <= 0.5
+    np.testing.assert_allclose(dva, dv, atol=2e-3)
+    gs = np.array([_free_kink(_track(seed=k), 120.0, fps=EXP.fps)[0] for k in range(200)])
+    assert 1.5 < np.median(gs) < 4.0 and np.mean(gs >= CollisionParams().wall_probe_gain) <= 0.03
+    assert _free_kink(_track(n=7), 104.0, fps=EXP.fps)[0] == 0.0
+
+
+def _rod_beside_wall_hit(kink_dv, *, center_y=0.0011, seed=1):
+    """Rod 1 bounces off the z− wall at frame 200 (a wall event); rod 2 lies against its side (axes 1.1 mm
+    apart) as a track without an event, its measured centre kinked by kink_dv at frame 200.3 (None: no kink)."""
+    from tracker.collisions import TrackData
+
+    zc = -HALF[2] + EXP.rod_types[0].length / 2 + 5e-4
+    ev = events([(1, 200.0, [0.0, 0.0, 0.3], [0, 0, zc], [0, 0, 1], 1)])
+    f = np.arange(180, 221)
+    c = np.tile([0.0, center_y, zc + 0.004], (len(f), 1))
+    obs = c.copy()
+    if kink_dv is not None:
+        obs = obs + np.outer(np.maximum(f - 200.3, 0) / EXP.fps, kink_dv)
+    obs = obs + np.random.default_rng(seed).normal(size=c.shape) * 1e-4
+    rod2 = TrackData(f, c, np.tile([1.0, 0.0, 0.0], (len(f), 1)), obs, np.full(3, 1e-4), np.zeros(0), 1)
+    return ev, {2: rod2}
+
+
+def test_wall_probe_finds_a_rod_pushed_at_a_wall_hit():
+    """A wall event whose rod pushes a neighbour at contact that has no event of its own: the neighbour's
+    measured centre shows a kink away from the wall rod at that time (χ² gain ≥ `wall_probe_gain`), and both
+    get a particle row (the wall rod's kink stands for both hits). Not without the kink, with a kink towards
+    the wall rod, with the neighbour 4 mm away, with the probe off, or without the tracks."""
+    away = np.array([0.0, 0.03, 0.0])
+    ev, tracks = _rod_beside_wall_hit(away)
+    out = classify_events(ev, static(), tracks=tracks)
+    rows = sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(), strict=True))
+    assert rows == [(1, KIND_PARTICLE, 2), (1, KIND_WALL, -5), (2, KIND_PARTICLE, 1)]
+    assert abs(out["frame"][out["particle"] == 2][0] - 200.3) <= 0.5
+    wall_only = [(1, KIND_WALL, -5)]
+    for evs, trs, prm in ((ev, tracks, CollisionParams(wall_probe_gain=0.0)), (ev, None, None),
+                          (*_rod_beside_wall_hit(None), None), (*_rod_beside_wall_hit(-away), None),
+                          (*_rod_beside_wall_hit(away, center_y=0.0045), None)):
+        out = classify_events(evs, static(), params=prm, tracks=trs)
+        rows = sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(), strict=True))
+        assert rows == wall_only, (prm, trs is None)
+
+
+def test_completion_reach_is_its_own_tolerance():
+    """`complete_contact_tol` is how far the completion looks for the rod a lone event is pushed from (the
+    pairs keep `contact_tol`): rod 2 lying 3 mm off rod 1's wall hit (surface gap 2.25 mm) is completed with
+    3 mm and not with the default 2 mm."""
+    rows = _wall_and_lone([0.0, 0.03, 0.02])
+    rows[1] = (2, 201.0, rows[1][2], [0, 0.003, rows[1][3][2]], [1, 0, 0], 1)
+    for tol, paired in ((2e-3, False), (3e-3, True)):
+        out = classify_events(events(rows), static(), params=CollisionParams(momentum_tol=0.1,
+                                                                             complete_contact_tol=tol))
+        assert (out["partner"][out["particle"] == 2].tolist() == [1]) is paired, tol
