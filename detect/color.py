@@ -51,6 +51,12 @@ JOIN_COS = math.cos(math.radians(8.0))
 MIN_WIDTH = 3.0
 #: Median of sin θ for isotropic rod directions (cos θ uniform): √3 / 2.
 MEDIAN_SIN = math.sqrt(3.0) / 2.0
+#: Fewest rods with two free ends in a frame for their lengths to place hidden ends (`_length_prior`).
+PRIOR_MIN = 8
+#: Half-width (px) of the length window of `_length_prior`.
+PRIOR_TOL = 5.0
+#: Longest component decomposed, in longest rods (a longer one is clutter and gives no rods).
+EXTENT = 5.0
 #: Columns of the table `detect_rods` returns.
 COLUMNS = ("color", "x1", "y1", "x2", "y2", "width", "score")
 
@@ -340,7 +346,7 @@ class ColorDetector:
             max_len = float(top.max()) if top.max() > 0 else None
         rows = _k.fit_components(start, xs, ys, labels, fit_widths, fit_widths * self._multi,
                                  float(max_len or 0.0), 8, 3.0,
-                                 MAX_SEGMENTS, 3.0 * max_len if max_len else 400.0, max_gap)
+                                 MAX_SEGMENTS, EXTENT * max_len if max_len else 400.0, max_gap)
         _k.trim_junctions(rows, labels, fit_widths)
         lab = rows[:, 8].astype(np.int64)
         c = rows[:, 0:2]
@@ -385,7 +391,15 @@ class ColorDetector:
                 limit = np.where(a > 0, k * span, np.inf)
             if max_len is not None:
                 limit = np.minimum(limit, 1.12 * max_len)
-            q1, q2 = _extend_hidden(q1, q2, out[:, 7].astype(np.int64), labels, lab, width, limit, self.hidden)
+            flags = out[:, 7].astype(np.int64)
+            lengths = None
+            if self.aspect is None:
+                # no aspect ratios: the lengths of the frame's rods with two free ends are the distribution
+                # a rod with hidden ends is drawn from
+                both_free = (flags & 6) == 6
+                if both_free.sum() >= PRIOR_MIN:
+                    lengths = np.sort(np.linalg.norm(q2 - q1, axis=1)[both_free])
+            q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths)
         if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0)):
             d = q2 - q1
             ln = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
@@ -460,7 +474,8 @@ def _mean_sin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: np.ndarray, lab: np.ndarray,
-                   width: np.ndarray, limit: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray]:
+                   width: np.ndarray, limit: np.ndarray, share: float, *,
+                   lengths: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Carry ends that stop at an occluder (not refined as free ends) into it.
 
     The tip of a rod that dives under another object lies somewhere under the occluder's crossing of the
@@ -470,7 +485,9 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     mean length of isotropic rods (L = limit · sin θ, cos θ uniform) between the visible length and the
     visible length plus the runs, that extension shared by the hidden ends in proportion to their runs.
     Where more of the rod's own class follows the occluder on the axis (a piece beyond it too short to be
-    fitted and joined), the end goes to that piece's end instead, within `limit`.
+    fitted and joined), the end goes to that piece's end instead, within `limit`. With `lengths` (sorted,
+    px: the frame's rods with two free ends, used when the aspect ratios are unknown) the extension is the
+    one that gives the rod the commonest of those lengths within its reach (`_length_prior`) instead.
     """
     m = len(q1)
     d = q2 - q1
@@ -537,6 +554,11 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     cap = np.where(known, np.maximum(limit - ln, 0.0), np.inf)
     e1 = np.minimum(share * r1, np.where(known, ext_prior * w1, cap))
     e2 = np.minimum(share * r2, np.where(known, ext_prior * (1 - w1), np.maximum(cap - e1, 0.0)))
+    if lengths is not None:
+        # the frame's rod lengths instead of the share or the isotropic prior
+        ext = _length_prior(ln, np.minimum(total, np.maximum(cap, 0.0)), lengths)
+        e1 = np.where(total > 0, ext * w1, e1)
+        e2 = np.where(total > 0, ext * (1 - w1), e2)
     f1, f2 = fars
     room = np.where(known, limit, np.inf) - ln
     use1 = (f1 > 0) & (f1 <= room)
@@ -546,6 +568,27 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     if share <= 0:
         e1 = e2 = np.zeros(m)
     return q1 - e1[:, None] * u, q2 + e2[:, None] * u
+
+
+def _length_prior(ln: np.ndarray, room: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Extension (px, 0 … `room`, in 1 px steps) of rods of visible length `ln` whose hidden tips lie within
+    `room` px more: the one that holds the most of the sample `lengths` (sorted, px; the frame's rods with
+    two free ends) between ln and ln + room within PRIOR_TOL px of ln + extension; ties take the middle of
+    the best extensions, and without a sample in that range the middle of the room.
+    """
+    steps = np.arange(0.0, 97.0)
+    lo = ln[:, None]
+    hi = (ln + room)[:, None]
+    t = lo + steps[None, :]
+    a = np.maximum(t - PRIOR_TOL, lo)
+    b = np.minimum(t + PRIOR_TOL, hi)
+    cnt = np.searchsorted(lengths, b, side="right") - np.searchsorted(lengths, a, side="left")
+    cnt = np.where(steps[None, :] <= room[:, None], cnt, -1)
+    top = cnt.max(axis=1)
+    at = cnt == top[:, None]
+    first = np.argmax(at, axis=1)
+    last = len(steps) - 1 - np.argmax(at[:, ::-1], axis=1)
+    return np.minimum(0.5 * (steps[first] + steps[last]), room)
 
 
 def _tips(q1: np.ndarray, q2: np.ndarray, width: np.ndarray, aspect: np.ndarray, refined: np.ndarray):
