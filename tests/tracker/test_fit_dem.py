@@ -121,11 +121,51 @@ def test_wall_f1_target_at_low_noise(fitted):
 
 def test_collision_f1_target(fitted):
     """The issue's target F1 ≥ 0.9 for particle and wall collisions: met at 0.2 mm (particle 0.900, wall 0.902;
-    with these noise draws: over four noise seeds the particle F1 at 0.2 mm is 0.86–0.90) and at 0.1 mm
-    (0.918, 0.925), not at 0.3 mm (docs/trajectories.md)."""
+    with this noise draw: over draws 0–3 the particle F1 at 0.2 mm is 0.864–0.900, see the strict xfail below)
+    and at 0.1 mm (0.918, 0.925), not at 0.3 mm (docs/trajectories.md)."""
     for noise in (1e-4, 2e-4):
         _, _, _, cm = fitted[noise]
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9, noise
+
+
+@pytest.fixture(scope="module")
+def draws(drop, fitted):
+    """Collision scores of noise draws 0–3 (draw 0 is `fitted`'s) per noise level."""
+    exp, states, events = drop
+    out = {}
+    for noise in (1e-4, 2e-4, 3e-4):
+        out[noise] = [fitted[noise][3]]
+        for seed in (1, 2, 3):
+            fit, coll = fit_rods(noisy_rods(exp, states, noise, seed=seed), exp)
+            out[noise].append(score(exp, states, events, fit, coll)[1])
+    return out
+
+
+def test_collision_scores_over_noise_draws(draws):
+    """Measured over noise draws 0–3 (docs/trajectories.md): the target F1 ≥ 0.9 holds for particle and wall
+    collisions on every draw at 0.1 mm (particle 0.915–0.929, wall 0.917–0.934); mean particle F1 0.883 at
+    0.2 mm and 0.841 at 0.3 mm, wall 0.896 and 0.881; confusion ≤ 3 % on every draw."""
+    for cm in draws[1e-4]:
+        assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
+    for noise, pf, wf in ((2e-4, 0.88, 0.89), (3e-4, 0.835, 0.875)):
+        print(noise, [f"{cm.particle_f1:.3f}/{cm.wall_f1:.3f}" for cm in draws[noise]])
+        assert np.mean([cm.particle_f1 for cm in draws[noise]]) >= pf, noise
+        assert np.mean([cm.wall_f1 for cm in draws[noise]]) >= wf, noise
+    assert max(cm.confusion for d in draws.values() for cm in d) <= 0.03
+
+
+@pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.2 mm on every noise draw: particle F1 "
+                   "0.864-0.900 (mean 0.883), wall 0.885-0.902 (docs/trajectories.md, Shortfalls)")
+def test_collision_f1_target_on_every_draw_at_0_2_mm(draws):
+    for cm in draws[2e-4]:
+        assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
+
+
+@pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.3 mm: particle F1 0.827-0.851 (mean 0.841), "
+                   "wall 0.880-0.882 over noise draws 0-3 (docs/trajectories.md, Shortfalls)")
+def test_collision_f1_target_at_0_3_mm(draws):
+    for cm in draws[3e-4]:
+        assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
 
 
 def test_partner_completion_raises_particle_recall(drop):
