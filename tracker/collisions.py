@@ -19,6 +19,9 @@ velocity), with the rod's fitted centre and axis at the event time and its chang
   `time_tol` a wall or a third rod took, is a collision with that rod too (its kink gets a particle row); with
   the tracks (`TrackData`), an event still alone tests each rod at contact without an event for the kink that
   momentum conservation predicts, −m Δv / m_rod (`probe_kink`), and pairs with the best one that shows it;
+- **wall probe**: with the tracks, a rod at contact with a wall event's rod and without an event of its own is
+  tested for a kink of free direction at that time pointing away from the wall rod (χ² gain ≥ `wall_probe_gain`);
+  if one shows it, both get a particle row (the wall rod's kink stands for both hits);
 - **particle, partner unknown** (-99): every other event (most partners are untracked black rods);
 - **double wall hits**: wall events of one rod with the same wall closer than `merge_frames` count once.
 
