@@ -23,6 +23,8 @@ velocity), with the rod's fitted centre and axis at the event time and its chang
   tested for a kink of free direction at that time pointing away from the wall rod (χ² gain ≥ `wall_probe_gain`);
   if one shows it, both get a particle row (the wall rod's kink stands for both hits);
 - **particle, partner unknown** (-99): every other event (most partners are untracked black rods);
+- **edges and corners**: a wall event whose rod touches a wall of another axis too, with the velocity change
+  pointing away from it (within `second_wall_angle`), is a collision with both walls;
 - **double wall hits**: wall events of one rod with the same wall closer than `merge_frames` count once.
 
 Times in the output follow DESIGN.md: ``frame`` is the sub-frame event time in camera frames, ``time`` =
@@ -56,6 +58,7 @@ EVENT_COLUMNS = ("particle", "frame", "dv", "center", "axis", "rodtype")
 
 #: Wall ids of DESIGN.md per (axis, side): side 0 = negative wall, 1 = positive wall.
 _WALL_ID = {(0, 0): -1, (0, 1): -2, (1, 0): -3, (1, 1): -4, (2, 0): -5, (2, 1): -6}
+_WALL_AXIS = {w: a for (a, _), w in _WALL_ID.items()}
 
 
 @dataclass(frozen=True)
@@ -126,10 +129,12 @@ class CollisionParams:
     probe_ratio: float = 4.0
     complete_contact_tol: float = 2.0e-3
     wall_probe_gain: float = 9.0
+    second_wall_angle: float = 65.0
 
     def __post_init__(self) -> None:
         for name in ("wall_tol", "pair_wall_tol", "contact_tol", "complete_contact_tol", "time_tol", "momentum_tol",
-                     "merge_frames", "time_window", "complete_significance", "probe_z", "wall_probe_gain"):
+                     "merge_frames", "time_window", "complete_significance", "probe_z", "wall_probe_gain",
+                     "second_wall_angle"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"collisions: {name} must be a finite number >= 0, got {v!r}")
@@ -512,9 +517,9 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     # ---- walls: an end cap within wall_tol of a wall, velocity change away from it. A moving wall is
     # taken at its closest approach within ±time_window frames of the event (the event time is known to
     # about a frame, and a wall vibrating at 8 g moves up to ~4 mm per frame)
-    def wall_hits(idx: np.ndarray, angle: float, tol: float) -> np.ndarray:
+    def wall_hits(idx: np.ndarray, angle: float, tol: float, exclude: np.ndarray | None = None) -> np.ndarray:
         """Wall id hit by each event in idx (0: none): an end cap within tol of a wall, Δv within angle of
-        its inward normal.
+        its inward normal (walls of the axis of the wall id in `exclude` left out).
         """
         out = np.zeros(len(idx), np.int64)
         if not len(idx):
@@ -532,6 +537,10 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         cos_min = math.cos(math.radians(angle))
         inward = np.stack([dv[idx], -dv[idx]], axis=2)                    # Δv · n_in per (axis, side)
         ok = (gap <= tol) & (inward >= cos_min * dvn[:, None, None])
+        if exclude is not None:
+            for f_idx, wid in enumerate(exclude):
+                if wid in _WALL_AXIS:
+                    ok[f_idx, _WALL_AXIS[wid], :] = False
         score = np.where(ok, gap, np.inf).reshape(len(idx), 6)
         best = np.argmin(score, axis=1)
         hit = np.isfinite(score[np.arange(len(idx)), best])
@@ -587,6 +596,11 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         both = np.flatnonzero(paired)
         w2 = wall_hits(both, 90.0 - 1e-9, prm.pair_wall_tol)
         extra, extra_wall = both[w2 != 0], w2[w2 != 0]
+    if prm.second_wall_angle > 0:
+        walled = np.flatnonzero(kind == KIND_WALL)
+        w3 = wall_hits(walled, prm.second_wall_angle, prm.wall_tol, exclude=partner[walled])
+        extra = np.concatenate([extra, walled[w3 != 0]])
+        extra_wall = np.concatenate([extra_wall, w3[w3 != 0]])
     second_i, second_p = second_i + comp_i, second_p + comp_p
     if second_i:
         extra = np.concatenate([extra, np.array(second_i, np.int64)])

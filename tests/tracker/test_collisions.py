@@ -169,7 +169,8 @@ def test_segment_distance_against_sampling():
                                                ({"probe_ratio": 0.5}, "probe_ratio"),
                                                ({"complete_significance": float("inf")}, "complete_significance"),
                                                ({"complete_contact_tol": -1e-3}, "complete_contact_tol"),
-                                               ({"wall_probe_gain": float("nan")}, "wall_probe_gain")])
+                                               ({"wall_probe_gain": float("nan")}, "wall_probe_gain"),
+                                               ({"second_wall_angle": -5.0}, "second_wall_angle")])
 def test_bad_parameters_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         CollisionParams(**kwargs)
@@ -398,3 +399,18 @@ def test_completion_reach_is_its_own_tolerance():
         out = classify_events(events(rows), static(), params=CollisionParams(momentum_tol=0.1,
                                                                              complete_contact_tol=tol))
         assert (out["partner"][out["particle"] == 2].tolist() == [1]) is paired, tol
+
+
+def test_a_hit_into_an_edge_is_a_collision_with_both_walls():
+    """A rod lying along y in the edge of the floor (z−) and the x− wall bounces up and away from the x− wall:
+    one kink, two wall collisions. With the velocity change (nearly) along z only (within 65° of the floor's
+    normal, 78° off the x− wall's), only the floor; with `second_wall_angle` 0, only the best wall."""
+    rt = EXP.rod_types[0]
+    r = rt.diameter / 2
+    c = [-HALF[0] + r + 5e-4, 0.0, -HALF[2] + r + 5e-4]
+    def rows(dv, prm=None):
+        out = classify_events(events([(1, 200.0, dv, c, [0, 1, 0], 1)]), static(), params=prm)
+        return sorted(zip(out["kind"].tolist(), out["partner"].tolist(), strict=True))
+    assert rows([0.1, 0.0, 0.15]) == [(KIND_WALL, -5), (KIND_WALL, -1)]
+    assert rows([0.02, 0.0, 0.1]) == [(KIND_WALL, -5)]
+    assert len(rows([0.1, 0.0, 0.15], CollisionParams(second_wall_angle=0.0))) == 1
