@@ -1368,20 +1368,21 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
 
 
 @njit(cache=True, nogil=True)
-def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_gap):
-    """Join collinear pieces of one class whose gap is covered by other objects (an occluding rod).
+def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_gap, cover):
+    """Join collinear pieces of one class across a gap (an occluding rod, a shadow, glare).
 
     p1, p2 : (M, 2) float64 ends (px); lab : (M,) int64 classes; npix, wrms : (M,) float64 pixel counts and
     rms widths; labels : (H, W) uint8 pixel classes; widths : (256,) expected width per class (px);
     max_len : longest rod (px, 0 = no limit); cos_max : cosine of the largest angle between long pieces;
-    max_gap : longest gap bridged (px).
+    max_gap : longest gap bridged (px); cover : the share (0-1) of the line across a gap over 2 px that must be
+    on foreground (0: none; real frames have shadows, glare and faded stretches there).
 
     For each pair of one class the joint line is the principal axis of the four ends (each piece weighted
     by its length), pointing from the first piece to the second; each piece longer than 2.5 w must be
     parallel to it (within the larger of the angle of `cos_max` and atan(2.5 px / its length), at most 25°)
     with its ends within max(1.5, 0.35 w) + 1.25 px of it, a shorter one (no reliable direction) must have
     its centre within w / 2 and its ends within w of it; and the gap between them along it must be at most
-    `max_gap` with 60 % of the line across a gap over
+    `max_gap` with a share `cover` of the line across a gap over
     2 px on foreground. The joined rod runs along the joint line over both extents. In rounds (at most 8),
     per class in increasing order, the pairs by increasing gap, each piece joined at most once a round.
 
@@ -1508,7 +1509,7 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
                 j = pb[q]
                 if used[i] or used[j]:
                     continue
-                if gaps[q] > 2.0:
+                if gaps[q] > 2.0 and cover > 0.0:
                     cnt = 0
                     fg = 0
                     tt = 1.0
@@ -1519,7 +1520,7 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
                         if labels[yi, xi] != 0:
                             fg += 1
                         tt += 1.0
-                    if fg < 0.6 * cnt:
+                    if fg < cover * cnt:
                         continue
                 used[i] = True
                 used[j] = True

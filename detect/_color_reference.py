@@ -640,7 +640,7 @@ def _pair(p1, p2, a, b, wexp, amin, max_len, max_gap):
     return gap, c + lo * v, c + hi * v, c + max(ta) * v, v
 
 
-def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_gap):
+def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_gap, cover):
     """`_color_kernels.join_pieces`."""
     p1, p2 = p1.astype(np.float64).copy(), p2.astype(np.float64).copy()
     npix, wrms = npix.astype(np.float64).copy(), wrms.astype(np.float64).copy()
@@ -666,11 +666,11 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
                 ii, jj, gap, e1, e2, st, v = cands[q]
                 if used[ii] or used[jj]:
                     continue
-                if gap > 2.0:
+                if gap > 2.0 and cover > 0.0:
                     ts = np.arange(1.0, gap, 1.0)
                     xi = np.clip(np.floor(st[0] + ts * v[0] + 0.5).astype(int), 0, w - 1)
                     yi = np.clip(np.floor(st[1] + ts * v[1] + 0.5).astype(int), 0, h - 1)
-                    if np.sum(labels[yi, xi] != 0) < 0.6 * len(ts):
+                    if np.sum(labels[yi, xi] != 0) < cover * len(ts):
                         continue
                 used[ii] = used[jj] = True
                 a, b = rows[ii], rows[jj]

@@ -13,7 +13,7 @@ One frame goes through these steps:
    extent); otherwise it is decomposed by a Hough search for the best-supported band, whose pixels are
    removed before the next search (crossing, touching and side-by-side rods of one colour); a piece longer
    than the longest rod is cut at its narrowest point.
-5. **Joining**: collinear pieces of one colour whose gap is covered by another object (an occluding rod)
+5. **Joining**: collinear pieces of one colour across a short gap (an occluding rod, a shadow, glare)
    become one rod with the outer ends.
 6. **Sub-pixel refinement**: across the rod, the share of the rod colour in each pixel (projection on the
    line from the local background colour to the rod colour) integrates to the width and its centroid gives
@@ -47,6 +47,10 @@ MAX_SEGMENTS = 12
 END_RESIDUAL = 30.0
 #: Cosine of the largest angle between two long pieces joined into one rod (8°).
 JOIN_COS = math.cos(math.radians(8.0))
+#: Share of a gap between two collinear pieces that must be on foreground for them to be joined (was 0.6: on
+#: real frames the stretch between the pieces of one rod is often shadow, glare or a faded part of the rod
+#: and reads as background; a gap of bare wall is two rods).
+JOIN_COVER = 0.15
 #: Narrowest apparent width (px) a component must have to count as a width sample of its colour.
 MIN_WIDTH = 3.0
 #: Median of sin θ for isotropic rod directions (cos θ uniform): √3 / 2.
@@ -362,7 +366,7 @@ class ColorDetector:
                 limit = np.where(own > 0, np.minimum(limit, own), limit)
             p1, p2, lab, npix, wrms = _cut_long(p1, p2, lab, npix, wrms, limit)
         p1, p2, lab, npix, wrms = _k.join_pieces(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab, npix, wrms,
-                                                 labels, widths, float(max_len or 0.0), JOIN_COS, max_gap)
+                                                 labels, widths, float(max_len or 0.0), JOIN_COS, max_gap, JOIN_COVER)
         w_exp = widths[lab]
         width0 = np.where(wrms > 0.5, np.minimum(wrms, 1.5 * w_exp), w_exp)
         rods = np.column_stack([p1, p2, width0]).astype(np.float64)

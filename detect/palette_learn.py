@@ -359,7 +359,7 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     draft = Palette(tuple(colors), extra=pal_extra)
     # the outlier distance of the classifier: the learned classes are tight (core pixels only), so the
     # distance that detects best on the learning frames is chosen from a few
-    best = None
+    scores = []
     for mm in MAHALANOBIS:
         det = ColorDetector(draft, roi=[], max_mahalanobis=mm)
         hits = found_n = 0
@@ -369,10 +369,14 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
             hits += h
             found_n += nd
             need += nt
-        f1 = 2 * hits / max(found_n + need, 1)
-        if best is None or f1 > best[0] + 1e-9:
-            best = (f1, mm)
-    pal_extra["background"]["max_mahalanobis"] = best[1]
+        scores.append((2 * hits / max(found_n + need, 1), need))
+    # a few frames tell the distances apart only to about one standard error of F1 (sqrt(F1 (1 - F1) / rods));
+    # within it of the best, the widest distance (the learned classes are fitted to core pixels only, so
+    # unseen frames need the wider one)
+    top = max(f for f, _ in scores)
+    se = math.sqrt(max(top * (1 - top), 0.0) / max(scores[0][1], 1))
+    pal_extra["background"]["max_mahalanobis"] = max(mm for mm, (f, _) in zip(MAHALANOBIS, scores, strict=True)
+                                                      if f >= top - se)
     draft = Palette(tuple(colors), extra=pal_extra)
     # one detection pass on the learning frames: widths, lengths, region, offsets
     det = ColorDetector(draft, roi=[])

@@ -258,7 +258,7 @@ def test_join_pieces_matches_reference_and_joins_across_an_occluder():
     wrms = np.array([7.0, 7.0, 7.0, 7.0])
     widths = np.zeros(256)
     widths[[1, 2]] = 7.0
-    args = (labels, widths, 0.0, math.cos(math.radians(8.0)), 32.0)
+    args = (labels, widths, 0.0, math.cos(math.radians(8.0)), 32.0, 0.6)
     got = K.join_pieces(p1, p2, lab, npix, wrms, *args)
     ref = R.join_pieces(p1, p2, lab, npix, wrms, *args)
     for g, r in zip(got, ref, strict=True):
@@ -268,10 +268,15 @@ def test_join_pieces_matches_reference_and_joins_across_an_occluder():
     k = int(np.argmax(qn))
     assert qn[k] == 1100.0
     assert _near(q1[k], q2[k], np.array([10.0, 50.0]), np.array([180.0, 55.0]), 1.0)
-    # without foreground across the gap, no join
+    # without foreground across the gap, no join when 60 % of it must be covered; joined when none need be
     empty = np.zeros_like(labels)
     got2 = K.join_pieces(p1, p2, lab, npix, wrms, empty, *args[1:])
     assert len(got2[0]) == 4
+    got3 = K.join_pieces(p1, p2, lab, npix, wrms, empty, *args[1:-1], 0.0)
+    ref3 = R.join_pieces(p1, p2, lab, npix, wrms, empty, *args[1:-1], 0.0)
+    assert len(got3[0]) == 3
+    for g, r in zip(got3, ref3, strict=True):
+        np.testing.assert_allclose(g, r, atol=1e-9)
 
 
 def test_join_pieces_respects_max_length():
@@ -279,8 +284,8 @@ def test_join_pieces_respects_max_length():
     p1 = np.array([[10.0, 30.0], [100.0, 30.0]])
     p2 = np.array([[90.0, 30.0], [190.0, 30.0]])
     args = (np.array([1, 1]), np.array([500.0, 600.0]), np.array([7.0, 7.0]), labels, np.full(256, 7.0))
-    joined = K.join_pieces(p1, p2, *args, 0.0, math.cos(math.radians(8.0)), 32.0)
-    kept = K.join_pieces(p1, p2, *args, 120.0, math.cos(math.radians(8.0)), 32.0)
+    joined = K.join_pieces(p1, p2, *args, 0.0, math.cos(math.radians(8.0)), 32.0, 0.6)
+    kept = K.join_pieces(p1, p2, *args, 120.0, math.cos(math.radians(8.0)), 32.0, 0.6)
     assert len(joined[0]) == 1 and len(kept[0]) == 2
 
 
