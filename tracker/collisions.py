@@ -130,11 +130,12 @@ class CollisionParams:
     complete_contact_tol: float = 2.0e-3
     wall_probe_gain: float = 9.0
     second_wall_angle: float = 65.0
+    second_wall_tol: float = 1.5e-3
 
     def __post_init__(self) -> None:
         for name in ("wall_tol", "pair_wall_tol", "contact_tol", "complete_contact_tol", "time_tol", "momentum_tol",
                      "merge_frames", "time_window", "complete_significance", "probe_z", "wall_probe_gain",
-                     "second_wall_angle"):
+                     "second_wall_angle", "second_wall_tol"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"collisions: {name} must be a finite number >= 0, got {v!r}")
@@ -598,7 +599,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         extra, extra_wall = both[w2 != 0], w2[w2 != 0]
     if prm.second_wall_angle > 0:
         walled = np.flatnonzero(kind == KIND_WALL)
-        w3 = wall_hits(walled, prm.second_wall_angle, prm.wall_tol, exclude=partner[walled])
+        w3 = wall_hits(walled, prm.second_wall_angle, prm.second_wall_tol, exclude=partner[walled])
         extra = np.concatenate([extra, walled[w3 != 0]])
         extra_wall = np.concatenate([extra_wall, w3[w3 != 0]])
     second_i, second_p = second_i + comp_i, second_p + comp_p

@@ -170,7 +170,8 @@ def test_segment_distance_against_sampling():
                                                ({"complete_significance": float("inf")}, "complete_significance"),
                                                ({"complete_contact_tol": -1e-3}, "complete_contact_tol"),
                                                ({"wall_probe_gain": float("nan")}, "wall_probe_gain"),
-                                               ({"second_wall_angle": -5.0}, "second_wall_angle")])
+                                               ({"second_wall_angle": -5.0}, "second_wall_angle"),
+                                               ({"second_wall_tol": float("inf")}, "second_wall_tol")])
 def test_bad_parameters_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         CollisionParams(**kwargs)
@@ -404,7 +405,8 @@ def test_completion_reach_is_its_own_tolerance():
 def test_a_hit_into_an_edge_is_a_collision_with_both_walls():
     """A rod lying along y in the edge of the floor (z−) and the x− wall bounces up and away from the x− wall:
     one kink, two wall collisions. With the velocity change (nearly) along z only (within 65° of the floor's
-    normal, 78° off the x− wall's), only the floor; with `second_wall_angle` 0, only the best wall."""
+    normal, 78° off the x− wall's), only the floor; with `second_wall_angle` 0, only the best wall; 2 mm from the
+    x− wall, only the floor unless `second_wall_tol` reaches it."""
     rt = EXP.rod_types[0]
     r = rt.diameter / 2
     c = [-HALF[0] + r + 5e-4, 0.0, -HALF[2] + r + 5e-4]
@@ -414,3 +416,6 @@ def test_a_hit_into_an_edge_is_a_collision_with_both_walls():
     assert rows([0.1, 0.0, 0.15]) == [(KIND_WALL, -5), (KIND_WALL, -1)]
     assert rows([0.02, 0.0, 0.1]) == [(KIND_WALL, -5)]
     assert len(rows([0.1, 0.0, 0.15], CollisionParams(second_wall_angle=0.0))) == 1
+    c[0] += 1.5e-3                                  # 2 mm from the x− wall: beyond second_wall_tol
+    assert rows([0.1, 0.0, 0.15]) == [(KIND_WALL, -5)]
+    assert rows([0.1, 0.0, 0.15], CollisionParams(second_wall_tol=2.5e-3)) == [(KIND_WALL, -5), (KIND_WALL, -1)]
