@@ -33,7 +33,7 @@ from detect._colormodel import MODEL_KEY, ColorModel, Gaussians, bgr_to_lab
 from tracker.config import Color, ConfigError, Palette
 from tracker.store import Table
 
-__all__ = ["fit_gmm", "learn_palette", "rod_pixel_samples"]
+__all__ = ["fit_gmm", "learn_palette", "pick_distance", "rod_pixel_samples"]
 
 #: Brightness factors applied to the samples before fitting.
 AUGMENT = (0.92, 1.0, 1.08)
@@ -258,6 +258,17 @@ def _hull(rods: Sequence[Table], margin: float) -> np.ndarray | None:
     return centre + (hull - centre) * (r + margin) / np.maximum(r, 1e-9)
 
 
+def pick_distance(distances: Sequence[float], f1: Sequence[float], rods: int) -> float:
+    """The classifier's outlier distance from the F1 of detection with each on the learning frames: the widest
+    within one standard error, sqrt(F1 (1 - F1) / rods), of the best. A few frames tell the distances apart
+    only to about that, and the learned classes are fitted to core pixels only, so unseen frames need the
+    wider one.
+    """
+    top = max(f1)
+    se = math.sqrt(max(top * (1.0 - top), 0.0) / max(rods, 1))
+    return float(max(d for d, f in zip(distances, f1, strict=True) if f >= top - se))
+
+
 def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palette: Palette,
                   components: int = 2, background_components: int = 10, roi_margin: float = 40.0,
                   seed: int = 0) -> Palette:
@@ -370,13 +381,7 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
             found_n += nd
             need += nt
         scores.append((2 * hits / max(found_n + need, 1), need))
-    # a few frames tell the distances apart only to about one standard error of F1 (sqrt(F1 (1 - F1) / rods));
-    # within it of the best, the widest distance (the learned classes are fitted to core pixels only, so
-    # unseen frames need the wider one)
-    top = max(f for f, _ in scores)
-    se = math.sqrt(max(top * (1 - top), 0.0) / max(scores[0][1], 1))
-    pal_extra["background"]["max_mahalanobis"] = max(mm for mm, (f, _) in zip(MAHALANOBIS, scores, strict=True)
-                                                      if f >= top - se)
+    pal_extra["background"]["max_mahalanobis"] = pick_distance(MAHALANOBIS, [f for f, _ in scores], scores[0][1])
     draft = Palette(tuple(colors), extra=pal_extra)
     # one detection pass on the learning frames: widths, lengths, region, offsets
     det = ColorDetector(draft, roi=[])

@@ -6,7 +6,7 @@ from detect_data import render_mixture, stack
 
 from detect._colormodel import ColorModel, Gaussians
 from detect.color import ColorDetector
-from detect.palette_learn import MAHALANOBIS, fit_gmm, learn_palette
+from detect.palette_learn import MAHALANOBIS, fit_gmm, learn_palette, pick_distance
 from detect.stage import aspect_ratios
 from tracker.config import Palette, load_palette, mixture
 from tracker.evaluate import detection_metrics
@@ -28,7 +28,7 @@ def test_learned_palette_detects_about_as_well_as_the_hand_palette(learned, mixt
         det = ColorDetector(pal, aspect=aspect_ratios(exp))
         res[name] = detection_metrics(truth, stack([det(im) for im, _ in mixture_frames]),
                                       tracked=exp.palette.tracked)
-    # measured: hand 0.84 / 0.82 / 1.34 px, learned 0.77 / 0.76 / 1.16 px (recall / precision / median): the
+    # measured: hand 0.84 / 0.82 / 1.34 px, learned 0.77 / 0.76 / 1.21 px (recall / precision / median): the
     # learned palette falls 6-7 points short of the hand one here (docs/detection.md)
     assert res["learned"].recall >= res["hand"].recall - 0.10
     assert res["learned"].precision >= res["hand"].precision - 0.10
@@ -57,6 +57,15 @@ def test_learned_fields(learned, tmp_path):
     back = load_palette(tmp_path / "p.json")
     lut = ColorModel.from_palette(learned).lut(bits=4)
     np.testing.assert_array_equal(ColorModel.from_palette(back).lut(bits=4), lut)
+
+
+def test_pick_distance_takes_the_widest_within_one_standard_error():
+    # 600 rods at F1 0.74: one standard error is 0.018 (the real frames' F1s 0.734-0.739 are all within it)
+    assert pick_distance(MAHALANOBIS, [0.7336, 0.7368, 0.739, 0.7372], 600) == 11.0
+    # 267 rods at F1 0.806: standard error 0.024; 0.786 is within it, 0.70 is not
+    assert pick_distance(MAHALANOBIS, [0.806, 0.755, 0.736, 0.786], 267) == 11.0
+    assert pick_distance(MAHALANOBIS, [0.806, 0.755, 0.736, 0.70], 267) == 4.5
+    assert pick_distance(MAHALANOBIS, [0.60, 0.80, 0.70, 0.70], 10000) == 6.0
 
 
 def test_fit_gmm_recovers_two_gaussians():
