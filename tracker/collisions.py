@@ -105,7 +105,8 @@ class CollisionParams:
         The probed kink's amplitude must lie within [1/probe_ratio, probe_ratio] of the prediction.
     complete_contact_tol : float
         Largest surface gap, m, at which the completion (from the events and from the tracks) looks for the rod a
-        lone event is pushed away from (the pairs use `contact_tol`).
+        lone event is pushed away from (the pairs use `contact_tol`); an event completed beyond `contact_tol`
+        gets no wall row of its own from `pair_wall_tol`.
     wall_probe_gain : float
         Wall probe (needs the tracks): a rod at contact (`contact_tol`) with a wall event's rod, without an event
         of its own within `time_tol`, whose measured centre shows a kink of any direction pointing away from the
@@ -127,7 +128,7 @@ class CollisionParams:
     probe_z: float = 1.5
     complete_significance: float = 4.0
     probe_ratio: float = 4.0
-    complete_contact_tol: float = 2.0e-3
+    complete_contact_tol: float = 2.5e-3
     wall_probe_gain: float = 9.0
     second_wall_angle: float = 65.0
     second_wall_tol: float = 1.5e-3
@@ -558,6 +559,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     # has an event of its own within time_tol, already taken by a wall or by a third rod (one kink of that rod
     # stands for both contacts): the contact is a collision of the two, and that kink gets a particle row
     comp_i, comp_p = [], []
+    far_pair = np.zeros(n, bool)      # completed beyond contact_tol: no wall row of its own from the pair rule
     if prm.complete_partners and len(wei):
         lone = np.zeros(n, bool)
         lone[free[w == 0]] = True
@@ -571,9 +573,10 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
                 b, a = int(b_[q]), int(a_[q])
                 if b not in best or wgap[q] < best[b][0]:
                     best[b] = (float(wgap[q]), a)
-        for b, (_, a) in sorted(best.items()):
+        for b, (g_, a) in sorted(best.items()):
             partner[b] = part[a]
             paired[b] = True
+            far_pair[b] = g_ > prm.contact_tol
             comp_i.append(a)
             comp_p.append(part[b])
     probe_rows = _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg,
@@ -594,7 +597,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     extra = np.zeros(0, np.int64)
     extra_wall = np.zeros(0, np.int64)
     if prm.pair_wall_tol > 0:
-        both = np.flatnonzero(paired)
+        both = np.flatnonzero(paired & ~far_pair)
         w2 = wall_hits(both, 90.0 - 1e-9, prm.pair_wall_tol)
         extra, extra_wall = both[w2 != 0], w2[w2 != 0]
     if prm.second_wall_angle > 0:

@@ -393,13 +393,33 @@ def test_wall_probe_finds_a_rod_pushed_at_a_wall_hit():
 def test_completion_reach_is_its_own_tolerance():
     """`complete_contact_tol` is how far the completion looks for the rod a lone event is pushed from (the
     pairs keep `contact_tol`): rod 2 lying 3 mm off rod 1's wall hit (surface gap 2.25 mm) is completed with
-    3 mm and not with the default 2 mm."""
+    the default 2.5 mm and not with 2 mm."""
     rows = _wall_and_lone([0.0, 0.03, 0.02])
     rows[1] = (2, 201.0, rows[1][2], [0, 0.003, rows[1][3][2]], [1, 0, 0], 1)
-    for tol, paired in ((2e-3, False), (3e-3, True)):
-        out = classify_events(events(rows), static(), params=CollisionParams(momentum_tol=0.1,
-                                                                             complete_contact_tol=tol))
-        assert (out["partner"][out["particle"] == 2].tolist() == [1]) is paired, tol
+    for prm, paired in ((CollisionParams(momentum_tol=0.1, complete_contact_tol=2e-3), False),
+                        (CollisionParams(momentum_tol=0.1), True)):
+        out = classify_events(events(rows), static(), params=prm)
+        assert (out["partner"][out["particle"] == 2].tolist() == [1]) is paired, prm
+
+
+def test_a_completion_beyond_contact_gets_no_wall_row_of_its_own():
+    """Rod 2 lies on the floor 2.25 mm (surface gap) beside rod 1, which bounces off the floor; rod 2 is pushed
+    away from rod 1 and slightly up (72° off the floor's normal: not a wall hit of its own). The completion pairs
+    them; the rule that gives a paired event at a wall its wall row as well does not apply to a completion
+    beyond `contact_tol` (within it, it does)."""
+    zc = -HALF[2] + EXP.rod_types[0].length / 2 + 5e-4
+    z2 = -HALF[2] + EXP.rod_types[0].diameter / 2 + 5e-4
+    rows = [(1, 200.0, [0.0, 0.0, 0.3], [0, 0, zc], [0, 0, 1], 1),
+            (2, 201.0, [0.0, 0.03, 0.01], [0, 0.003, z2], [1, 0, 0], 1)]
+
+    def rows_of(prm):
+        out = classify_events(events(rows), static(), params=prm)
+        sel = out["particle"] == 2
+        return sorted(zip(out["kind"][sel].tolist(), out["partner"][sel].tolist(), strict=True))
+
+    assert rows_of(CollisionParams(momentum_tol=0.1)) == [(KIND_PARTICLE, 1)]
+    assert rows_of(CollisionParams(momentum_tol=0.1, contact_tol=2.5e-3)) == \
+        [(KIND_PARTICLE, 1), (KIND_WALL, -5)]
 
 
 def test_a_hit_into_an_edge_is_a_collision_with_both_walls():
