@@ -64,7 +64,7 @@ def test_shipped_model_on_held_out_frames(heldout):
     assert metrics.err_median <= CEIL_ERR_MEDIAN, metrics
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped model, trained 2.4 hours on a shared CPU, falls short of "
+@pytest.mark.xfail(strict=True, reason="the shipped model, trained 3.6 hours on a shared CPU, falls short of "
                                        "the issue's targets (docs/keypoint.md, Shortfalls)")
 def test_issue_targets_on_held_out_frames(heldout):
     metrics = _metrics(heldout)
