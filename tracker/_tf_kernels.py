@@ -712,7 +712,7 @@ def _x_to_theta(order, nodes, nn, x, m, theta):
 
 
 @njit(cache=True, error_model="numpy")
-def _local_start(order, y, m, x, nodes, q, theta):
+def _local_start(order, y, m, x, nodes, q, lwq, theta):
     """Give a new knot q a non-zero slope change: half a local least-squares step on the residual.
 
     Order 2: the value at the new node moves along the hat function between its neighbour nodes; order 1:
@@ -733,8 +733,18 @@ def _local_start(order, y, m, x, nodes, q, theta):
                 g[a] += m[t] * (y[t, a] - x[t, a]) * h
         if qq <= 0.0:
             return False
+        # the minimiser of the local model ½ qq δ² − g·δ + lw (1/h_l + 1/h_r) ‖δ‖ (a soft threshold: the
+        # knot's slope change sized by how much the data gradient exceeds its cost), at least 1e-3 of the
+        # plain least-squares step so that the knot moves
+        gn = 0.0
         for a in range(k):
-            theta[q + 1, a] += 0.5 * g[a] / qq
+            gn += g[a] * g[a]
+        gn = math.sqrt(gn)
+        if gn <= 0.0:
+            return False
+        f = max(1.0 - lwq * (1.0 / (mid - lo) + 1.0 / (hi - mid)) / gn, 1e-3)
+        for a in range(k):
+            theta[q + 1, a] += f * g[a] / qq
         return True
     moved = False
     for side in range(2):
@@ -771,7 +781,7 @@ def _restricted_objective(order_h, nn, nk, h0, h1, bb, cc, lwk, theta, v):
 
 @njit(cache=True, error_model="numpy")
 def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, maxit, ub, rhs, grad, v, v_new,
-                       th_new, collapse):
+                       dv, vdv, dvv, collapse):
     """Damped Newton on the smooth restricted objective from a start where every knot moves (v_q ≠ 0).
 
     Returns 1 on convergence, −(q + 1) when slope changes collapse or reverse (the restricted minimiser has
@@ -838,23 +848,60 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
         for i in range(nn):
             for a in range(k):
                 dec -= grad[i, a] * rhs[i * k + a]
-        floor = 2.2e-16 * (c0 + abs(gval))
-        if dec <= max(tol * max(1.0, abs(gval + c0)), 1e3 * floor):
+        # the change of the objective along θ + s d from its parts (no cancellation against c0, whose
+        # rounding is ~1e-16 · ½ Σ m y², far above the decrease near the optimum in noise units):
+        # Δf(s) = s (∇q·d) + ½ s² dᵀ(H ⊗ I)d + Σ_q lw_q (‖v_q + s Δv_q‖ − ‖v_q‖)
+        dhd = 0.0
+        for i in range(nn):
+            for a in range(k):
+                di = rhs[i * k + a]
+                hd = h0[i] * di
+                if order_h == 1:
+                    if i < nn - 1:
+                        hd += h1[i] * rhs[(i + 1) * k + a]
+                    if i > 0:
+                        hd += h1[i - 1] * rhs[(i - 1) * k + a]
+                dhd += di * hd
+        gpen = 0.0
+        for q in range(nk):
+            nv = _unorm(v, q)
+            vd = 0.0
+            dd = 0.0
+            for a in range(k):
+                s_ = 0.0
+                for i in range(w):
+                    s_ += cc[q, i] * rhs[(q + i) * k + a]
+                dv[q, a] = s_
+                vd += v[q, a] * s_
+                dd += s_ * s_
+            vdv[q] = vd
+            dvv[q] = dd
+            gpen += lwk[q] * vd / nv
+        gq = -dec - gpen
+        fabs = abs(gval + c0)
+        floor = 2.2e-16 * max(1.0, fabs)
+        if dec <= max(tol * max(1.0, fabs), 1e2 * floor):
             return 1
         step = 1.0
         accepted = False
-        gnew = gval
+        df = 0.0
         for _ls in range(40):
-            for i in range(nn):
-                for a in range(k):
-                    th_new[i, a] = theta[i, a] + step * rhs[i * k + a]
-            gnew = _restricted_objective(order_h, nn, nk, h0, h1, bb, cc, lwk, th_new, v_new)
-            if gnew <= gval - 1e-4 * step * dec:
+            df = step * gq + 0.5 * step * step * dhd
+            for q in range(nk):
+                nv = _unorm(v, q)
+                d2 = 2.0 * step * vdv[q] + step * step * dvv[q]        # ‖v + s Δv‖² − ‖v‖²
+                nn2 = nv * nv + d2
+                nnew = math.sqrt(nn2) if nn2 > 0.0 else 0.0
+                df += lwk[q] * d2 / (nnew + nv)
+            if df <= -1e-4 * step * dec:
                 accepted = True
                 break
             step *= 0.5
         if not accepted:
-            return 1 if dec <= 1e6 * floor else 0
+            return 1 if dec <= 1e4 * floor else _smallest_knot(v, nk, collapse)
+        for q in range(nk):
+            for a in range(k):
+                v_new[q, a] = v[q, a] + step * dv[q, a]
         worst = -1
         for q in range(nk):
             dot = 0.0
@@ -867,14 +914,36 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
             return -(worst + 1)
         for i in range(nn):
             for a in range(k):
-                theta[i, a] = th_new[i, a]
+                theta[i, a] += step * rhs[i * k + a]
         for q in range(nk):
             for a in range(k):
                 v[q, a] = v_new[q, a]
-        gval = gnew
+        gval += df
         if step < 1e-3:
-            return 0
+            return _smallest_knot(v, nk, collapse)
     return 0
+
+
+@njit(cache=True, error_model="numpy")
+def _smallest_knot(v, nk, collapse):
+    """After short Newton steps: a knot whose slope change has become tiny (below 1e-3 of the largest) is
+    vanishing slowly (the norm is not smooth at zero); mark the smallest as collapsed and return −(q + 1),
+    else 0 (leave the problem to the interior-point method).
+    """
+    q_min = -1
+    n_min = math.inf
+    vmax = 0.0
+    for q in range(nk):
+        nv = _unorm(v, q)
+        vmax = max(vmax, nv)
+        collapse[q] = False
+        if nv < n_min:
+            n_min = nv
+            q_min = q
+    if q_min < 0 or n_min >= 1e-3 * vmax:
+        return 0
+    collapse[q_min] = True
+    return -(q_min + 1)
 
 
 @njit(cache=True, error_model="numpy")
@@ -917,7 +986,9 @@ def active_set_solve(y, m, lw, order, active, x, warm, reltol, dual_tol, max_out
     cc = np.empty((p, order + 1))
     lwk = np.empty(p)
     theta = np.empty((p + 2, k))
-    th_new = np.empty((p + 2, k))
+    dv = np.empty((p, k))
+    vdv = np.empty(p)
+    dvv = np.empty(p)
     grad = np.empty((p + 2, k))
     ub2 = np.empty((p + 2, 2))
     bw = k * (order + 1) - 1
@@ -961,9 +1032,10 @@ def active_set_solve(y, m, lw, order, active, x, warm, reltol, dual_tol, max_out
                 _x_to_theta(order, nodes, nn, x, m, theta)
                 for q in range(nk):
                     if fresh[knots[q]]:
-                        _local_start(order, y, m, x, nodes, q, theta)
+                        _local_start(order, y, m, x, nodes, q, lwk[q], theta)
                 res_n = _newton_restricted(order_h, nn, nk, h0[:nn], h1[:nn], bb[:nn], c0, cc[:nk], lwk[:nk],
-                                           theta[:nn], reltol, 30, ubn, rhs, grad, v, v_new, th_new, collapse)
+                                           theta[:nn], reltol, 30, ubn, rhs, grad, v, v_new, dv, vdv, dvv,
+                                           collapse)
                 again = False
                 if res_n < 0:
                     # knots collapsed: drop them and solve again from the current point (once per knot;
