@@ -712,10 +712,12 @@ def _x_to_theta(order, nodes, nn, x, m, theta):
 
 
 @njit(cache=True, error_model="numpy")
-def _local_start(order, y, m, x, nodes, q, lwq, theta):
-    """Give a new knot q a non-zero slope change: half a local least-squares step on the residual.
+def _local_start(order, y, m, x, nodes, q, lwq, lw, theta):
+    """Give a new knot q a non-zero slope change.
 
-    Order 2: the value at the new node moves along the hat function between its neighbour nodes; order 1:
+    Order 2: the value at the new node moves along the hat function between its neighbour nodes by the
+    minimiser of the local model (the data term along the hat, the neighbouring knots' penalties to first
+    order, the new knot's own penalty: a soft threshold, at least 1e-3 of the least-squares step); order 1:
     the two segments it separates move halfway towards their own weighted means. Returns False when the
     neighbourhood holds no data.
     """
@@ -733,6 +735,23 @@ def _local_start(order, y, m, x, nodes, q, lwq, theta):
                 g[a] += m[t] * (y[t, a] - x[t, a]) * h
         if qq <= 0.0:
             return False
+        # moving the new node also changes the slope changes of the neighbouring knots (by δ/h): their
+        # penalty's gradient, lw v̂ / h, counts against the data's
+        n = y.shape[0]
+        for side in range(2):
+            node = lo if side == 0 else hi
+            if node <= 0 or node >= n - 1:
+                continue
+            h = (mid - lo) if side == 0 else (hi - mid)
+            nv = 0.0
+            for a in range(k):
+                d2 = x[node + 1, a] - 2.0 * x[node, a] + x[node - 1, a]
+                nv += d2 * d2
+            nv = math.sqrt(nv)
+            if nv > 0.0:
+                for a in range(k):
+                    d2 = x[node + 1, a] - 2.0 * x[node, a] + x[node - 1, a]
+                    g[a] -= lw[node - 1] * d2 / (nv * h)
         # the minimiser of the local model ½ qq δ² − g·δ + lw (1/h_l + 1/h_r) ‖δ‖ (a soft threshold: the
         # knot's slope change sized by how much the data gradient exceeds its cost), at least 1e-3 of the
         # plain least-squares step so that the knot moves
@@ -1032,7 +1051,7 @@ def active_set_solve(y, m, lw, order, active, x, warm, reltol, dual_tol, max_out
                 _x_to_theta(order, nodes, nn, x, m, theta)
                 for q in range(nk):
                     if fresh[knots[q]]:
-                        _local_start(order, y, m, x, nodes, q, lwk[q], theta)
+                        _local_start(order, y, m, x, nodes, q, lwk[q], lw, theta)
                 res_n = _newton_restricted(order_h, nn, nk, h0[:nn], h1[:nn], bb[:nn], c0, cc[:nk], lwk[:nk],
                                            theta[:nn], reltol, 30, ubn, rhs, grad, v, v_new, dv, vdv, dvv,
                                            collapse)
@@ -1264,6 +1283,16 @@ def hinge_rss_grid(t, y, m, taus, out):
 
 
 @njit(cache=True, error_model="numpy")
+def _arange_into(start, stop, step, out):
+    """The length of np.arange(start, stop, step); its values start + i · step go into out when they fit."""
+    g_n = max(int(math.ceil((stop - start) / step)), 0)
+    if g_n <= out.shape[0]:
+        for i in range(g_n):
+            out[i] = start + i * step
+    return g_n
+
+
+@njit(cache=True, error_model="numpy")
 def refine_times(t, y, m, times, lo, hi, out):
     """Sub-frame kink times by grid search on the joined two-line fits, all kinks in one call (reference:
     ``tracker.trendfilter._refine_times_numpy``, the same steps).
@@ -1284,10 +1313,18 @@ def refine_times(t, y, m, times, lo, hi, out):
     out : (K,) float ndarray
         Output: the refined times.
     """
-    n = t.shape[0]
+    n, k = y.shape
     K = times.shape[0]
     for i in range(K):
         out[i] = times[i]
+    c0 = np.empty(n + 1)
+    c1 = np.empty(n + 1)
+    c2 = np.empty(n + 1)
+    cy0 = np.empty((n + 1, k))
+    cy1 = np.empty((n + 1, k))
+    bw = np.empty((3, k))
+    grid = np.empty(32)
+    rss = np.empty(32)
     for i in range(K):
         left = out[i - 1] if i > 0 else -np.inf
         right = out[i + 1] if i + 1 < K else np.inf
@@ -1301,16 +1338,23 @@ def refine_times(t, y, m, times, lo, hi, out):
         ts = t[s0:s1]
         ys = y[s0:s1]
         ws = m[s0:s1]
-        grid = np.arange(a, b + 1e-9, 0.2)
-        rss = np.empty(grid.shape[0])
-        hinge_rss_sorted(ts, ys, ws, grid, rss)
-        best = grid[np.argmin(rss)]
-        grid = np.arange(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02)
-        rss = np.empty(grid.shape[0])
-        hinge_rss_sorted(ts, ys, ws, grid, rss)
-        j = np.argmin(rss)
+        # grids as np.arange(start, stop, step) would give them (start + i · step)
+        g_n = _arange_into(a, b + 1e-9, 0.2, grid)
+        if g_n > grid.shape[0]:
+            grid = np.empty(g_n)
+            rss = np.empty(g_n)
+            _arange_into(a, b + 1e-9, 0.2, grid)
+        _hinge_rss_ws(ts, ys, ws, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+        best = grid[np.argmin(rss[:g_n])]
+        g_n = _arange_into(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid)
+        if g_n > grid.shape[0]:
+            grid = np.empty(g_n)
+            rss = np.empty(g_n)
+            _arange_into(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid)
+        _hinge_rss_ws(ts, ys, ws, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+        j = np.argmin(rss[:g_n])
         best = grid[j]
-        if 0 < j < grid.shape[0] - 1:
+        if 0 < j < g_n - 1:
             d2 = rss[j - 1] - 2 * rss[j] + rss[j + 1]
             if d2 > 0:
                 best = grid[j] + 0.02 * 0.5 * (rss[j - 1] - rss[j + 1]) / d2
@@ -1439,17 +1483,28 @@ def hinge_rss_sorted(t, y, m, taus, out):
         Output.
     """
     n, k = y.shape
+    _hinge_rss_ws(t, y, m, taus, taus.shape[0], out, np.empty(n + 1), np.empty(n + 1), np.empty(n + 1),
+                  np.empty((n + 1, k)), np.empty((n + 1, k)), np.empty((3, k)))
+
+
+@njit(cache=True, error_model="numpy")
+def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1, b):
+    """`hinge_rss_sorted` on the first G taus with caller-provided work arrays (c0, c1, c2 of length ≥ n + 1,
+    cy0, cy1 of shape ≥ (n + 1, k), b of shape (3, k)): no allocation per call.
+    """
+    n, k = y.shape
     if n == 0:
-        for g in range(taus.shape[0]):
+        for g in range(G):
             out[g] = 0.0
         return
     t0 = t[0]
     # suffix sums: index i holds the sum over points i … n − 1
-    c0 = np.zeros(n + 1)
-    c1 = np.zeros(n + 1)
-    c2 = np.zeros(n + 1)
-    cy0 = np.zeros((n + 1, k))
-    cy1 = np.zeros((n + 1, k))
+    c0[n] = 0.0
+    c1[n] = 0.0
+    c2[n] = 0.0
+    for a in range(k):
+        cy0[n, a] = 0.0
+        cy1[n, a] = 0.0
     syy = 0.0
     for i in range(n - 1, -1, -1):
         w = m[i]
@@ -1461,8 +1516,7 @@ def hinge_rss_sorted(t, y, m, taus, out):
             cy0[i, a] = cy0[i + 1, a] + w * y[i, a]
             cy1[i, a] = cy1[i + 1, a] + w * s * y[i, a]
             syy += w * y[i, a] * y[i, a]
-    b = np.empty((3, k))
-    for g in range(taus.shape[0]):
+    for g in range(G):
         tau = taus[g] - t0
         r = np.searchsorted(t, taus[g], side="right")    # points with t > τ (t = τ adds h = 0)
         g00 = c0[0]

@@ -57,6 +57,10 @@ SOLVERS = ("fast", "cvxpy")
 #: Relative duality gap of the fast solvers and the cvxpy reference (Clarabel's gap and feasibility).
 _RELTOL = 1e-11
 _CLARABEL_TOL = 1e-10
+#: Cold start of the fast solver: the full-size interior point stops at this relative gap, and its rows with a
+#: slope change above _COLD_REL of the largest are the active set's first knots.
+_COLD_GAP = 1e-8
+_COLD_REL = 1e-5
 
 
 class TrendFilterError(ValueError):
@@ -305,11 +309,11 @@ def _solve_fast(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int,
             # next to the optimum), and the active set finishes in about one round; this is ~2× faster than
             # growing the knots from none (a first, unweighted solve has a few hundred of them)
             x = _fill_missing(y, m)
-            info = kern.pdip_solve(y, m, lw, order, x, 1e-8, 200)
+            info = kern.pdip_solve(y, m, lw, order, x, _COLD_GAP, 200)
             if info[1] == 0:
                 a = np.linalg.norm(_diff(x, order), axis=1)
                 # relative to the largest kink, and not below 1e-10 noise units (exact data: none at all)
-                active = a > max(1e-5 * float(a.max()), 1e-10)
+                active = a > max(_COLD_REL * float(a.max()), 1e-10)
                 info = kern.active_set_solve(y, m, lw, order, active, x, True, _RELTOL, 1e-7, 400)
             if info[1] != 0:
                 active = np.zeros(n - order, np.bool_)
