@@ -385,3 +385,21 @@ def test_merge_kernel_matches_the_numpy_reference():
             np.testing.assert_allclose(a, b, atol=1e-9)
         if merges:
             assert len(out[0]) == 3 and abs(out[0][0] - 40.3) < 0.6
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cold_finish_by_newton_reaches_the_cvxpy_objective(seed):
+    # the cold start (full-size interior point to a gap of 1e-8, knots above 1e-5 of the largest) is finished
+    # by Newton's method alone, and its point is not above cvxpy's objective (the line search and decrement
+    # use the objective's change, which does not cancel against ½ Σ m y²)
+    y, _, _, _ = standin(400, 3, 12, seed)
+    y = np.ascontiguousarray(y - y.mean(axis=0))
+    m, lw = np.ones(400), np.full(398, 8.0)
+    x = y.copy()
+    kern.pdip_solve(y, m, lw, 2, x, 1e-8, 200)
+    a = np.linalg.norm(np.diff(x, 2, axis=0), axis=1)
+    active = a > 1e-5 * a.max()
+    info = kern.active_set_solve(y, m, lw, 2, active, x, True, 1e-11, 1e-7, 400)
+    assert info[1] == 0 and info[2] == 0 and info[3] >= 1
+    oc = tf.objective(y, tf._solve_cvxpy(y, m, lw, 2), lam=1.0, weights=lw)
+    assert (tf.objective(y, x, lam=1.0, weights=lw) - oc) / oc < 1e-9
