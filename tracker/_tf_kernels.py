@@ -712,10 +712,12 @@ def _x_to_theta(order, nodes, nn, x, m, theta):
 
 
 @njit(cache=True, error_model="numpy")
-def _local_start(order, y, m, x, nodes, q, theta):
-    """Give a new knot q a non-zero slope change: half a local least-squares step on the residual.
+def _local_start(order, y, m, x, nodes, q, lwq, lw, theta):
+    """Give a new knot q a non-zero slope change.
 
-    Order 2: the value at the new node moves along the hat function between its neighbour nodes; order 1:
+    Order 2: the value at the new node moves along the hat function between its neighbour nodes by the
+    minimiser of the local model (the data term along the hat, the neighbouring knots' penalties to first
+    order, the new knot's own penalty: a soft threshold, at least 1e-3 of the least-squares step); order 1:
     the two segments it separates move halfway towards their own weighted means. Returns False when the
     neighbourhood holds no data.
     """
@@ -733,8 +735,35 @@ def _local_start(order, y, m, x, nodes, q, theta):
                 g[a] += m[t] * (y[t, a] - x[t, a]) * h
         if qq <= 0.0:
             return False
+        # moving the new node also changes the slope changes of the neighbouring knots (by δ/h): their
+        # penalty's gradient, lw v̂ / h, counts against the data's
+        n = y.shape[0]
+        for side in range(2):
+            node = lo if side == 0 else hi
+            if node <= 0 or node >= n - 1:
+                continue
+            h = (mid - lo) if side == 0 else (hi - mid)
+            nv = 0.0
+            for a in range(k):
+                d2 = x[node + 1, a] - 2.0 * x[node, a] + x[node - 1, a]
+                nv += d2 * d2
+            nv = math.sqrt(nv)
+            if nv > 0.0:
+                for a in range(k):
+                    d2 = x[node + 1, a] - 2.0 * x[node, a] + x[node - 1, a]
+                    g[a] -= lw[node - 1] * d2 / (nv * h)
+        # the minimiser of the local model ½ qq δ² − g·δ + lw (1/h_l + 1/h_r) ‖δ‖ (a soft threshold: the
+        # knot's slope change sized by how much the data gradient exceeds its cost), at least 1e-3 of the
+        # plain least-squares step so that the knot moves
+        gn = 0.0
         for a in range(k):
-            theta[q + 1, a] += 0.5 * g[a] / qq
+            gn += g[a] * g[a]
+        gn = math.sqrt(gn)
+        if gn <= 0.0:
+            return False
+        f = max(1.0 - lwq * (1.0 / (mid - lo) + 1.0 / (hi - mid)) / gn, 1e-3)
+        for a in range(k):
+            theta[q + 1, a] += f * g[a] / qq
         return True
     moved = False
     for side in range(2):
@@ -771,7 +800,7 @@ def _restricted_objective(order_h, nn, nk, h0, h1, bb, cc, lwk, theta, v):
 
 @njit(cache=True, error_model="numpy")
 def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, maxit, ub, rhs, grad, v, v_new,
-                       th_new, collapse):
+                       dv, vdv, dvv, collapse):
     """Damped Newton on the smooth restricted objective from a start where every knot moves (v_q ≠ 0).
 
     Returns 1 on convergence, −(q + 1) when slope changes collapse or reverse (the restricted minimiser has
@@ -838,23 +867,60 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
         for i in range(nn):
             for a in range(k):
                 dec -= grad[i, a] * rhs[i * k + a]
-        floor = 2.2e-16 * (c0 + abs(gval))
-        if dec <= max(tol * max(1.0, abs(gval + c0)), 1e3 * floor):
+        # the change of the objective along θ + s d from its parts (no cancellation against c0, whose
+        # rounding is ~1e-16 · ½ Σ m y², far above the decrease near the optimum in noise units):
+        # Δf(s) = s (∇q·d) + ½ s² dᵀ(H ⊗ I)d + Σ_q lw_q (‖v_q + s Δv_q‖ − ‖v_q‖)
+        dhd = 0.0
+        for i in range(nn):
+            for a in range(k):
+                di = rhs[i * k + a]
+                hd = h0[i] * di
+                if order_h == 1:
+                    if i < nn - 1:
+                        hd += h1[i] * rhs[(i + 1) * k + a]
+                    if i > 0:
+                        hd += h1[i - 1] * rhs[(i - 1) * k + a]
+                dhd += di * hd
+        gpen = 0.0
+        for q in range(nk):
+            nv = _unorm(v, q)
+            vd = 0.0
+            dd = 0.0
+            for a in range(k):
+                s_ = 0.0
+                for i in range(w):
+                    s_ += cc[q, i] * rhs[(q + i) * k + a]
+                dv[q, a] = s_
+                vd += v[q, a] * s_
+                dd += s_ * s_
+            vdv[q] = vd
+            dvv[q] = dd
+            gpen += lwk[q] * vd / nv
+        gq = -dec - gpen
+        fabs = abs(gval + c0)
+        floor = 2.2e-16 * max(1.0, fabs)
+        if dec <= max(tol * max(1.0, fabs), 1e2 * floor):
             return 1
         step = 1.0
         accepted = False
-        gnew = gval
+        df = 0.0
         for _ls in range(40):
-            for i in range(nn):
-                for a in range(k):
-                    th_new[i, a] = theta[i, a] + step * rhs[i * k + a]
-            gnew = _restricted_objective(order_h, nn, nk, h0, h1, bb, cc, lwk, th_new, v_new)
-            if gnew <= gval - 1e-4 * step * dec:
+            df = step * gq + 0.5 * step * step * dhd
+            for q in range(nk):
+                nv = _unorm(v, q)
+                d2 = 2.0 * step * vdv[q] + step * step * dvv[q]        # ‖v + s Δv‖² − ‖v‖²
+                nn2 = nv * nv + d2
+                nnew = math.sqrt(nn2) if nn2 > 0.0 else 0.0
+                df += lwk[q] * d2 / (nnew + nv)
+            if df <= -1e-4 * step * dec:
                 accepted = True
                 break
             step *= 0.5
         if not accepted:
-            return 1 if dec <= 1e6 * floor else 0
+            return 1 if dec <= 1e4 * floor else _smallest_knot(v, nk, collapse)
+        for q in range(nk):
+            for a in range(k):
+                v_new[q, a] = v[q, a] + step * dv[q, a]
         worst = -1
         for q in range(nk):
             dot = 0.0
@@ -867,14 +933,36 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
             return -(worst + 1)
         for i in range(nn):
             for a in range(k):
-                theta[i, a] = th_new[i, a]
+                theta[i, a] += step * rhs[i * k + a]
         for q in range(nk):
             for a in range(k):
                 v[q, a] = v_new[q, a]
-        gval = gnew
+        gval += df
         if step < 1e-3:
-            return 0
+            return _smallest_knot(v, nk, collapse)
     return 0
+
+
+@njit(cache=True, error_model="numpy")
+def _smallest_knot(v, nk, collapse):
+    """After short Newton steps: a knot whose slope change has become tiny (below 1e-3 of the largest) is
+    vanishing slowly (the norm is not smooth at zero); mark the smallest as collapsed and return −(q + 1),
+    else 0 (leave the problem to the interior-point method).
+    """
+    q_min = -1
+    n_min = math.inf
+    vmax = 0.0
+    for q in range(nk):
+        nv = _unorm(v, q)
+        vmax = max(vmax, nv)
+        collapse[q] = False
+        if nv < n_min:
+            n_min = nv
+            q_min = q
+    if q_min < 0 or n_min >= 1e-3 * vmax:
+        return 0
+    collapse[q_min] = True
+    return -(q_min + 1)
 
 
 @njit(cache=True, error_model="numpy")
@@ -917,7 +1005,9 @@ def active_set_solve(y, m, lw, order, active, x, warm, reltol, dual_tol, max_out
     cc = np.empty((p, order + 1))
     lwk = np.empty(p)
     theta = np.empty((p + 2, k))
-    th_new = np.empty((p + 2, k))
+    dv = np.empty((p, k))
+    vdv = np.empty(p)
+    dvv = np.empty(p)
     grad = np.empty((p + 2, k))
     ub2 = np.empty((p + 2, 2))
     bw = k * (order + 1) - 1
@@ -961,9 +1051,10 @@ def active_set_solve(y, m, lw, order, active, x, warm, reltol, dual_tol, max_out
                 _x_to_theta(order, nodes, nn, x, m, theta)
                 for q in range(nk):
                     if fresh[knots[q]]:
-                        _local_start(order, y, m, x, nodes, q, theta)
+                        _local_start(order, y, m, x, nodes, q, lwk[q], lw, theta)
                 res_n = _newton_restricted(order_h, nn, nk, h0[:nn], h1[:nn], bb[:nn], c0, cc[:nk], lwk[:nk],
-                                           theta[:nn], reltol, 30, ubn, rhs, grad, v, v_new, th_new, collapse)
+                                           theta[:nn], reltol, 30, ubn, rhs, grad, v, v_new, dv, vdv, dvv,
+                                           collapse)
                 again = False
                 if res_n < 0:
                     # knots collapsed: drop them and solve again from the current point (once per knot;
@@ -1192,6 +1283,16 @@ def hinge_rss_grid(t, y, m, taus, out):
 
 
 @njit(cache=True, error_model="numpy")
+def _arange_into(start, stop, step, out):
+    """The length of np.arange(start, stop, step); its values start + i · step go into out when they fit."""
+    g_n = max(int(math.ceil((stop - start) / step)), 0)
+    if g_n <= out.shape[0]:
+        for i in range(g_n):
+            out[i] = start + i * step
+    return g_n
+
+
+@njit(cache=True, error_model="numpy")
 def refine_times(t, y, m, times, lo, hi, out):
     """Sub-frame kink times by grid search on the joined two-line fits, all kinks in one call (reference:
     ``tracker.trendfilter._refine_times_numpy``, the same steps).
@@ -1212,10 +1313,18 @@ def refine_times(t, y, m, times, lo, hi, out):
     out : (K,) float ndarray
         Output: the refined times.
     """
-    n = t.shape[0]
+    n, k = y.shape
     K = times.shape[0]
     for i in range(K):
         out[i] = times[i]
+    c0 = np.empty(n + 1)
+    c1 = np.empty(n + 1)
+    c2 = np.empty(n + 1)
+    cy0 = np.empty((n + 1, k))
+    cy1 = np.empty((n + 1, k))
+    bw = np.empty((3, k))
+    grid = np.empty(32)
+    rss = np.empty(32)
     for i in range(K):
         left = out[i - 1] if i > 0 else -np.inf
         right = out[i + 1] if i + 1 < K else np.inf
@@ -1229,16 +1338,23 @@ def refine_times(t, y, m, times, lo, hi, out):
         ts = t[s0:s1]
         ys = y[s0:s1]
         ws = m[s0:s1]
-        grid = np.arange(a, b + 1e-9, 0.2)
-        rss = np.empty(grid.shape[0])
-        hinge_rss_sorted(ts, ys, ws, grid, rss)
-        best = grid[np.argmin(rss)]
-        grid = np.arange(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02)
-        rss = np.empty(grid.shape[0])
-        hinge_rss_sorted(ts, ys, ws, grid, rss)
-        j = np.argmin(rss)
+        # grids as np.arange(start, stop, step) would give them (start + i · step)
+        g_n = _arange_into(a, b + 1e-9, 0.2, grid)
+        if g_n > grid.shape[0]:
+            grid = np.empty(g_n)
+            rss = np.empty(g_n)
+            _arange_into(a, b + 1e-9, 0.2, grid)
+        _hinge_rss_ws(ts, ys, ws, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+        best = grid[np.argmin(rss[:g_n])]
+        g_n = _arange_into(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid)
+        if g_n > grid.shape[0]:
+            grid = np.empty(g_n)
+            rss = np.empty(g_n)
+            _arange_into(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid)
+        _hinge_rss_ws(ts, ys, ws, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+        j = np.argmin(rss[:g_n])
         best = grid[j]
-        if 0 < j < grid.shape[0] - 1:
+        if 0 < j < g_n - 1:
             d2 = rss[j - 1] - 2 * rss[j] + rss[j + 1]
             if d2 > 0:
                 best = grid[j] + 0.02 * 0.5 * (rss[j - 1] - rss[j + 1]) / d2
@@ -1367,17 +1483,28 @@ def hinge_rss_sorted(t, y, m, taus, out):
         Output.
     """
     n, k = y.shape
+    _hinge_rss_ws(t, y, m, taus, taus.shape[0], out, np.empty(n + 1), np.empty(n + 1), np.empty(n + 1),
+                  np.empty((n + 1, k)), np.empty((n + 1, k)), np.empty((3, k)))
+
+
+@njit(cache=True, error_model="numpy")
+def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1, b):
+    """`hinge_rss_sorted` on the first G taus with caller-provided work arrays (c0, c1, c2 of length ≥ n + 1,
+    cy0, cy1 of shape ≥ (n + 1, k), b of shape (3, k)): no allocation per call.
+    """
+    n, k = y.shape
     if n == 0:
-        for g in range(taus.shape[0]):
+        for g in range(G):
             out[g] = 0.0
         return
     t0 = t[0]
     # suffix sums: index i holds the sum over points i … n − 1
-    c0 = np.zeros(n + 1)
-    c1 = np.zeros(n + 1)
-    c2 = np.zeros(n + 1)
-    cy0 = np.zeros((n + 1, k))
-    cy1 = np.zeros((n + 1, k))
+    c0[n] = 0.0
+    c1[n] = 0.0
+    c2[n] = 0.0
+    for a in range(k):
+        cy0[n, a] = 0.0
+        cy1[n, a] = 0.0
     syy = 0.0
     for i in range(n - 1, -1, -1):
         w = m[i]
@@ -1389,8 +1516,7 @@ def hinge_rss_sorted(t, y, m, taus, out):
             cy0[i, a] = cy0[i + 1, a] + w * y[i, a]
             cy1[i, a] = cy1[i + 1, a] + w * s * y[i, a]
             syy += w * y[i, a] * y[i, a]
-    b = np.empty((3, k))
-    for g in range(taus.shape[0]):
+    for g in range(G):
         tau = taus[g] - t0
         r = np.searchsorted(t, taus[g], side="right")    # points with t > τ (t = τ adds h = 0)
         g00 = c0[0]
