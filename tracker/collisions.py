@@ -324,50 +324,32 @@ def probe_kink(tr: TrackData, t0: float, dv: np.ndarray, *, fps: float, half_wid
         s over its standard error, the amplitude (1: the predicted velocity change), and the kink time;
         (0, 0, t0) when the window holds too few frames.
     """
-    ok = np.all(np.isfinite(tr.observed), axis=1)
-    left = max([k for k in tr.knots if k < t0], default=-np.inf)
-    right = min([k for k in tr.knots if k > t0], default=np.inf)
-    f = tr.frames.astype(np.float64)
-    sel = ok & (f > max(left, t0 - window)) & (f < min(right, t0 + window))
-    if sel.sum() < min_frames:
-        return 0.0, 0.0, float(t0)
-    ts = f[sel]
-    Y = tr.observed[sel] / tr.noise
     g = np.asarray(dv, dtype=np.float64) / fps / tr.noise
     gg = float(g @ g)
-    taus = np.arange(max(t0 - half_width, ts[2]), min(t0 + half_width, ts[-3]) + 1e-9, 0.25)
     best = (0.0, 0.0, float(t0))
     if gg <= 0:
         return best
-    for tau in taus:
-        u = ts - tau
-        h = np.maximum(u, 0.0)
-        A = np.column_stack([np.ones_like(u), u])
-        G = A.T @ A
-        ht = h - A @ np.linalg.solve(G, A.T @ h)
-        hh = float(ht @ ht)
-        if hh <= 1e-12:
-            continue
-        sa = float(g @ (ht @ Y)) / (gg * hh)       # ht is orthogonal to the lines: Y needs no projection
+    for tau, hy, hh in _hinges(tr, t0, half_width, window, min_frames):
+        sa = float(g @ hy) / (gg * hh)
         z = sa * math.sqrt(gg * hh)
         if z > best[0]:
-            best = (z, sa, float(tau))
+            best = (z, sa, tau)
     return best
 
 
-def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0, window: float = 10.0,
-               min_frames: int = 8) -> tuple[float, np.ndarray, float]:
-    """`probe_kink` without a predicted direction: the largest χ² gain (noise units, 3 degrees of freedom) of
-    a kink of free 3D velocity change at τ within t0 ± half_width, that velocity change (m/s) and τ.
+def _hinges(tr: TrackData, t0: float, half_width: float, window: float, min_frames: int):
+    """The kinks `probe_kink` and `_free_kink` try: for τ on a 0.25-frame grid within t0 ± half_width, τ, the
+    hinge (t − τ)₊ made orthogonal to a line (ht) applied to the measured centres in noise units (ht · Y: ht is
+    orthogonal to the lines, so Y needs no projection) and ‖ht‖²; the centres are those strictly between the
+    track's knots next to t0, at most `window` frames away (none when fewer than `min_frames`).
     """
     ok = np.all(np.isfinite(tr.observed), axis=1)
     left = max([k for k in tr.knots if k < t0], default=-np.inf)
     right = min([k for k in tr.knots if k > t0], default=np.inf)
     f = tr.frames.astype(np.float64)
     sel = ok & (f > max(left, t0 - window)) & (f < min(right, t0 + window))
-    best = (0.0, np.zeros(3), float(t0))
     if sel.sum() < min_frames:
-        return best
+        return
     ts = f[sel]
     Y = tr.observed[sel] / tr.noise
     for tau in np.arange(max(t0 - half_width, ts[2]), min(t0 + half_width, ts[-3]) + 1e-9, 0.25):
@@ -378,10 +360,19 @@ def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0,
         hh = float(ht @ ht)
         if hh <= 1e-12:
             continue
-        proj = ht @ Y
-        g = float(proj @ proj) / hh
+        yield float(tau), ht @ Y, hh
+
+
+def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0, window: float = 10.0,
+               min_frames: int = 8) -> tuple[float, np.ndarray, float]:
+    """`probe_kink` without a predicted direction: the largest χ² gain (noise units, 3 degrees of freedom) of
+    a kink of free 3D velocity change at τ within t0 ± half_width, that velocity change (m/s) and τ.
+    """
+    best = (0.0, np.zeros(3), float(t0))
+    for tau, hy, hh in _hinges(tr, t0, half_width, window, min_frames):
+        g = float(hy @ hy) / hh
         if g > best[0]:
-            best = (g, proj / hh * tr.noise * fps, float(tau))
+            best = (g, hy / hh * tr.noise * fps, tau)
     return best
 
 
