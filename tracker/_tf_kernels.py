@@ -1283,13 +1283,18 @@ def hinge_rss_grid(t, y, m, taus, out):
 
 
 @njit(cache=True, error_model="numpy")
-def _arange_into(start, stop, step, out):
-    """The length of np.arange(start, stop, step); its values start + i · step go into out when they fit."""
+def _grid_rss(start, stop, step, grid, rss, t, y, m, c0, c1, c2, cy0, cy1, bw):
+    """`_hinge_rss_ws` on the grid np.arange(start, stop, step) would give (start + i · step), written into
+    grid and rss (new arrays when they are too short): (grid, rss, grid length).
+    """
     g_n = max(int(math.ceil((stop - start) / step)), 0)
-    if g_n <= out.shape[0]:
-        for i in range(g_n):
-            out[i] = start + i * step
-    return g_n
+    if g_n > grid.shape[0]:
+        grid = np.empty(g_n)
+        rss = np.empty(g_n)
+    for i in range(g_n):
+        grid[i] = start + i * step
+    _hinge_rss_ws(t, y, m, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+    return grid, rss, g_n
 
 
 @njit(cache=True, error_model="numpy")
@@ -1338,20 +1343,10 @@ def refine_times(t, y, m, times, lo, hi, out):
         ts = t[s0:s1]
         ys = y[s0:s1]
         ws = m[s0:s1]
-        # grids as np.arange(start, stop, step) would give them (start + i · step)
-        g_n = _arange_into(a, b + 1e-9, 0.2, grid)
-        if g_n > grid.shape[0]:
-            grid = np.empty(g_n)
-            rss = np.empty(g_n)
-            _arange_into(a, b + 1e-9, 0.2, grid)
-        _hinge_rss_ws(ts, ys, ws, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+        grid, rss, g_n = _grid_rss(a, b + 1e-9, 0.2, grid, rss, ts, ys, ws, c0, c1, c2, cy0, cy1, bw)
         best = grid[np.argmin(rss[:g_n])]
-        g_n = _arange_into(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid)
-        if g_n > grid.shape[0]:
-            grid = np.empty(g_n)
-            rss = np.empty(g_n)
-            _arange_into(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid)
-        _hinge_rss_ws(ts, ys, ws, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+        grid, rss, g_n = _grid_rss(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid, rss, ts, ys, ws,
+                                   c0, c1, c2, cy0, cy1, bw)
         j = np.argmin(rss[:g_n])
         best = grid[j]
         if 0 < j < g_n - 1:
