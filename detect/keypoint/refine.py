@@ -9,9 +9,9 @@ cell); the image pins the centre line down. For each rod (numpy, all rods of a f
    `min_contrast` (0–255 units) from the background is left alone.
 2. **Profiles**: at `stations` points along the rod (20 % … 80 % of its length) the share f of the rod colour
    in the image (the projection of each colour on the line from the background to the rod colour, clipped
-   to [0, 1]) across the rod, ± (w/2 + `margin`) px (6 px by default); its centroid is the centre line there. A profile counts
-   only when it is clean: f below 0.25 at both ends (no other object beside the rod), above 0.5 in its
-   middle (the rod is there), its area sum(f) ds between 0.5 and 1.6 widths.
+   to [0, 1]) across the rod, ± (w/2 + `margin`) px (6 px by default); its centroid is the centre line
+   there. A profile counts only when it is clean: f below 0.25 at both ends (no other object beside the
+   rod), above 0.5 in its middle (the rod is there), its area sum(f) ds between 0.5 and 1.6 widths.
 3. **Line**: the offsets of the clean profiles (at least 2) are fitted by a straight line along the rod
    (least squares, then once more without the profiles more than max(0.75 px, 2.5 × the median residual)
    off; 2 profiles: their mean offset); each end moves across the rod by the line's offset there, unless
