@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -144,19 +144,31 @@ def _pool_results(ex: Any, source: FrameSource, chunk: int, workers: int) -> Ite
         for res in ex.map(_detect_files, tasks):
             yield from res
         return
-    pending = []
+    for _, res in submit_batches(prefetch(source), max(1, chunk // 2), lambda b: ex.submit(_detect_images, b), workers):
+        yield from res
+
+
+def submit_batches(frames: Iterator[tuple[int, np.ndarray]], size: int, submit: Callable[[list], Any],
+                   workers: int) -> Iterator[tuple[list[int], Any]]:
+    """Decoded frames sent to a pool in batches: (frame numbers, result) of each batch, in order.
+
+    `frames` yields (number, image); `submit(batch)` returns a future. At most 2 · `workers` batches wait
+    at a time, so a long video is not decoded into memory ahead of the workers.
+    """
+    pending: list[tuple[list[int], Any]] = []
     batch: list[tuple[int, np.ndarray]] = []
-    for n, img in prefetch(source):
-        batch.append((n, img))
-        if len(batch) == max(1, chunk // 2):
-            pending.append(ex.submit(_detect_images, batch))
+    for item in frames:
+        batch.append(item)
+        if len(batch) == size:
+            pending.append(([n for n, _ in batch], submit(batch)))
             batch = []
         while len(pending) > 2 * workers:
-            yield from pending.pop(0).result()
+            nums, fut = pending.pop(0)
+            yield nums, fut.result()
     if batch:
-        pending.append(ex.submit(_detect_images, batch))
-    for fut in pending:
-        yield from fut.result()
+        pending.append(([n for n, _ in batch], submit(batch)))
+    for nums, fut in pending:
+        yield nums, fut.result()
 
 
 def detect_frames(source: FrameSource | str | os.PathLike, *, palette: Palette, workers: int = 1,

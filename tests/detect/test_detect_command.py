@@ -133,3 +133,45 @@ def test_worker_tasks_keep_every_worker_busy():
     assert _chunk_size(10_000, 2) == CHUNK == 8
     assert _chunk_size(0, 2) == CHUNK  # a video of unknown length
     assert _chunk_size(1, 4) == 1
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory, mixture_frames):
+    """The two rendered frames, each twice, as a Motion-JPEG video (decoded the same way every time)."""
+    path = tmp_path_factory.mktemp("video") / "cam1.avi"
+    h, w = mixture_frames[0][0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 100.0, (w, h))
+    for im, _ in mixture_frames * 2:
+        vw.write(im)
+    vw.release()
+    return path
+
+
+def test_a_video_in_worker_processes_gives_the_rows_of_one_process(video):
+    # the frames are decoded here and sent to the workers in batches (`detect.stage.submit_batches`)
+    one = detect_frames(video, palette=mixture().palette)
+    two = detect_frames(video, palette=mixture().palette, workers=2)
+    assert set(np.unique(one["frame"])) == {0, 1, 2, 3} and len(one) > 40
+    for col in one.columns:
+        np.testing.assert_array_equal(one[col], two[col])
+
+
+def test_the_pipeline_detects_a_video_in_a_pool_as_in_this_process(video, tmp_path):
+    from concurrent.futures import ProcessPoolExecutor
+
+    from detect.frames import FrameSource
+    from tracker.pipeline.detection import DetectJob, detect_camera
+
+    job = DetectJob(cam="cam1", source=FrameSource(video), palette=mixture().palette, method="color",
+                    options={}, key="video")
+    results = []
+    for k, pool in enumerate((None, ProcessPoolExecutor(max_workers=2))):
+        out = tmp_path / f"exp{k}.h5"
+        store.create(out, mixture())
+        table, info = detect_camera(out, job, pool=pool)
+        if pool is not None:
+            pool.shutdown()
+        assert info["n_frames"] == 4
+        results.append(table)
+    for col in results[0].columns:
+        np.testing.assert_array_equal(results[0][col], results[1][col])

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from detect.stage import detections_table, with_frame
+from detect.stage import detections_table, submit_batches, with_frame
 from tracker import store
 from tracker.config import Palette
 from tracker.pipeline.state import PARTIAL
@@ -173,20 +173,7 @@ def _pool_chunks(job: DetectJob, todo, pal: str, opt: str, pool) -> Iterator[tup
     from detect.frames import prefetch
 
     workers = getattr(pool, "_max_workers", 2)
-    pending: list[tuple[list[int], Any]] = []
-    batch: list[tuple[int, np.ndarray]] = []
-    for n, img in prefetch(todo):
-        batch.append((n, img))
-        if len(batch) == CHUNK:
-            pending.append(([m for m, _ in batch], pool.submit(detect_images, batch, pal, opt)))
-            batch = []
-        while len(pending) > 2 * workers:
-            nums, fut = pending.pop(0)
-            yield nums, fut.result()
-    if batch:
-        pending.append(([m for m, _ in batch], pool.submit(detect_images, batch, pal, opt)))
-    for nums, fut in pending:
-        yield nums, fut.result()
+    yield from submit_batches(prefetch(todo), CHUNK, lambda b: pool.submit(detect_images, b, pal, opt), workers)
 
 
 def _dask_chunks(todo: list, pal: str, opt: str, client) -> Iterator[tuple[list[int], Table]]:
