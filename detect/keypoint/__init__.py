@@ -71,9 +71,9 @@ def _impl(module: str, name: str) -> Callable[..., Any]:
 # The wrappers below have the signatures of the implementations (tests/detect/test_keypoint_lazy.py checks
 # that they agree), so that `help()` and editors show the real options without importing torch.
 def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os.PathLike | Any | None = None,
-                         device: str | Any | None = None, threshold: float = 0.3, end_threshold: float = 0.2,
-                         snap_radius: float = 12.0, refine: bool = True, expected: int | None = None,
-                         include_untracked: bool = False) -> Table:
+                         device: str | Any | None = None, threshold: float = 0.25, end_threshold: float = 0.2,
+                         snap_radius: float = 12.0, refine: bool = True, color_check: bool = True,
+                         expected: int | None = None, include_untracked: bool = False) -> Table:
     """Detect the rods of one BGR frame with the keypoint model; see `detect.keypoint.infer`.
 
     Returns a `tracker.store.Table` with the columns of `detect.color.detect_rods`: color, x1, y1, x2, y2,
@@ -81,21 +81,22 @@ def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os
     """
     return _impl("infer", "detect_rods_keypoint")(
         image, palette=palette, model=model, device=device, threshold=threshold, end_threshold=end_threshold,
-        snap_radius=snap_radius, refine=refine, expected=expected, include_untracked=include_untracked)
+        snap_radius=snap_radius, refine=refine, color_check=color_check, expected=expected,
+        include_untracked=include_untracked)
 
 
 def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                            model: str | os.PathLike | Any | None = None, device: str | Any | None = None,
-                           batch_size: int = 4, threshold: float = 0.3, end_threshold: float = 0.2,
-                           snap_radius: float = 12.0, refine: bool = True, expected: int | None = None,
-                           include_untracked: bool = False) -> list[Table]:
+                           batch_size: int = 4, threshold: float = 0.25, end_threshold: float = 0.2,
+                           snap_radius: float = 12.0, refine: bool = True, color_check: bool = True,
+                           expected: int | None = None, include_untracked: bool = False) -> list[Table]:
     """Detect the rods of many frames in batches (device auto: cuda when available); see
     `detect.keypoint.infer.detect_frames_keypoint`. Returns one table per frame.
     """
     return _impl("infer", "detect_frames_keypoint")(
         images, palette=palette, model=model, device=device, batch_size=batch_size, threshold=threshold,
-        end_threshold=end_threshold, snap_radius=snap_radius, refine=refine, expected=expected,
-        include_untracked=include_untracked)
+        end_threshold=end_threshold, snap_radius=snap_radius, refine=refine, color_check=color_check,
+        expected=expected, include_untracked=include_untracked)
 
 
 def load_model(path: str | os.PathLike | Any | None = None) -> Any:

@@ -4,13 +4,17 @@ The network runs with batch norm and the input normalisation folded into its con
 memory layout on the CPU (oneDNN's fastest path) and in half precision on a GPU; frames of a batch that
 differ in size are run in groups of equal size. H and W are padded (edge pixels repeated) to multiples of
 32 and the maps cropped back. The device is chosen automatically: cuda when available, else the CPU.
-After decoding (`detect.keypoint.decode`), each rod's ends move across the rod onto the centre line the
-image shows (`detect.keypoint.refine`, ``refine=True``).
+After decoding (`detect.keypoint.decode`), the pixels of the frame are classified with the palette's colour
+model (`detect.color.ColorDetector.classify`, ``color_check=True``): a rod whose middle is clearly another
+colour takes that colour (or is dropped when that colour, or the background, is not reported); then each
+rod's ends move across the rod onto the centre line the image shows and, with the colour check, along the
+rod to where its colour ends (`detect.keypoint.refine`, ``refine=True``).
 """
 
 from __future__ import annotations
 
 import functools
+import json
 import os
 from collections.abc import Iterable
 
@@ -27,7 +31,7 @@ from detect.frames import check_image  # noqa: E402
 from detect.keypoint.decode import decode_maps  # noqa: E402
 from detect.keypoint.io import KeypointModel, load_model  # noqa: E402
 from detect.keypoint.model import MULTIPLE, STRIDE, RodNet, fuse_batchnorm  # noqa: E402
-from detect.keypoint.refine import refine_axis  # noqa: E402
+from detect.keypoint.refine import check_classes, refine_axis, refine_ends  # noqa: E402
 from tracker.config import Palette  # noqa: E402
 from tracker.store import Table  # noqa: E402
 
@@ -102,6 +106,37 @@ def _get_engine(model: str | os.PathLike | KeypointModel | None, device: torch.d
     return _engine((path, os.path.getmtime(path), str(device)))
 
 
+@functools.lru_cache(maxsize=8)
+def _color_detector(palette_json: str) -> object:
+    """The colour detector of a palette (its pixel classifier; built once per palette)."""
+    from detect.color import ColorDetector
+
+    return ColorDetector(Palette.from_dict(json.loads(palette_json)))
+
+
+def _check_colours(rods: dict[str, np.ndarray], labels: np.ndarray, to_pal: np.ndarray, palette: Palette,
+                   wanted: list[int]) -> dict[str, np.ndarray]:
+    """`detect.keypoint.refine.check_classes` on decoded rods: a rod takes the class its pixels say; it is
+    dropped when they say background or a colour that is not decoded.
+    """
+    n_colours = len(palette)
+    tracked = np.asarray(palette.tracked, dtype=np.int64)
+    from_pal = np.full(n_colours + 1, -1, np.int64)  # pixel label -> model class
+    for cls, pal in enumerate(to_pal):
+        if pal >= 0:
+            from_pal[pal + 1] = cls
+    own = np.where(to_pal[rods["cls"]] >= 0, to_pal[rods["cls"]] + 1, -1)
+    new = check_classes(labels, rods["p1"], rods["p2"], own, np.arange(n_colours + 1))
+    # a rod of an untracked class (black) never becomes a tracked colour: it may only be dropped
+    untracked_rod = (own > 0) & ~np.isin(own - 1, tracked)
+    new = np.where(untracked_rod & np.isin(new - 1, tracked), own, new)
+    cls = np.where(new == own, rods["cls"], from_pal[np.clip(new, 0, n_colours)])
+    keep = np.isin(cls, wanted)
+    out = {k: v[keep] for k, v in rods.items()}
+    out["cls"] = cls[keep].astype(np.int64)
+    return out
+
+
 def _class_map(model: KeypointModel, palette: Palette, include_untracked: bool) -> tuple[list[int], np.ndarray]:
     """Model classes to decode and the palette index of every model class (-1: not in the palette)."""
     if not isinstance(palette, Palette):
@@ -149,9 +184,10 @@ def run_network(images: np.ndarray, *, model: str | os.PathLike | KeypointModel 
 
 def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                            model: str | os.PathLike | KeypointModel | None = None,
-                           device: str | torch.device | None = None, batch_size: int = 4, threshold: float = 0.3,
+                           device: str | torch.device | None = None, batch_size: int = 4, threshold: float = 0.25,
                            end_threshold: float = 0.2, snap_radius: float = 12.0, refine: bool = True,
-                           expected: int | None = None, include_untracked: bool = False) -> list[Table]:
+                           color_check: bool = True, expected: int | None = None,
+                           include_untracked: bool = False) -> list[Table]:
     """Detect the rods of many frames with the keypoint model, in batches.
 
     Parameters
@@ -171,7 +207,12 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
         Decoding (`detect.keypoint.decode.decode_maps`).
     refine : bool
         Move each rod's ends across the rod onto the centre line the image shows
-        (`detect.keypoint.refine.refine_axis`).
+        (`detect.keypoint.refine.refine_axis`) and, with `color_check`, along the rod to where its colour
+        ends (`detect.keypoint.refine.refine_ends`).
+    color_check : bool
+        Classify the frame's pixels with the palette's colour model (`detect.color.ColorDetector`): a rod
+        whose middle is clearly another colour takes it (`detect.keypoint.refine.check_classes`), or is
+        dropped when that is the background or a colour not reported (black, without `include_untracked`).
     expected : int, optional
         Keep the N best rods per colour.
     include_untracked : bool
@@ -195,6 +236,8 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
     engine = _get_engine(model, resolve_device(device))
     km = engine.model
     wanted, to_pal = _class_map(km, palette, include_untracked)
+    colours = _color_detector(json.dumps(palette.to_dict(), sort_keys=True)) if color_check and palette.tracked \
+        else None
     pending: list[tuple[int, np.ndarray]] = []
     results: dict[int, Table] = {}
 
@@ -207,8 +250,17 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
             rods = decode_maps(maps, len(km.classes), groups=km.net.groups, threshold=threshold,
                                end_threshold=end_threshold, snap_radius=snap_radius, classes=wanted)
             for (k, im), r in zip(group, rods, strict=True):
+                labels = colours.classify(im)[0] if colours is not None and len(r["cls"]) else None
+                if labels is not None:
+                    r = _check_colours(r, labels, to_pal, palette, wanted)
                 if refine and len(r["cls"]):
                     r["p1"], r["p2"], _ = refine_axis(im, r["p1"], r["p2"], r["width"])
+                    if labels is not None:
+                        # tracked colours only: black rods are many and touch one another, so a run of
+                        # black pixels does not end where one black rod does
+                        pal = to_pal[r["cls"]]
+                        own = np.where(np.isin(pal, palette.tracked), pal + 1, -1)
+                        r["p1"], r["p2"], _ = refine_ends(labels, r["p1"], r["p2"], own)
                 results[k] = _table(r, to_pal, expected)
         pending.clear()
 
@@ -224,9 +276,10 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
 
 
 def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os.PathLike | KeypointModel | None = None,
-                         device: str | torch.device | None = None, threshold: float = 0.3,
+                         device: str | torch.device | None = None, threshold: float = 0.25,
                          end_threshold: float = 0.2, snap_radius: float = 12.0, refine: bool = True,
-                         expected: int | None = None, include_untracked: bool = False) -> Table:
+                         color_check: bool = True, expected: int | None = None,
+                         include_untracked: bool = False) -> Table:
     """Detect the rods of one frame with the keypoint model (`detect_frames_keypoint` for one image).
 
     Returns
@@ -236,5 +289,5 @@ def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os
     """
     return detect_frames_keypoint([check_image(image, "image")], palette=palette, model=model, device=device,
                                   batch_size=1, threshold=threshold, end_threshold=end_threshold,
-                                  snap_radius=snap_radius, refine=refine, expected=expected,
-                                  include_untracked=include_untracked)[0]
+                                  snap_radius=snap_radius, refine=refine, color_check=color_check,
+                                  expected=expected, include_untracked=include_untracked)[0]

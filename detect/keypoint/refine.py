@@ -179,3 +179,176 @@ def refine_axis(image: np.ndarray, p1: np.ndarray, p2: np.ndarray, width: np.nda
     p2[move] += o2[move, None] * nrm[move]
     moved[move] = True
     return p1, p2, moved
+
+
+def _labels_at(labels: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Labels (uint8) of the pixels nearest to (x, y) px; 255 outside the image (and at NaN)."""
+    h, w = labels.shape
+    xi = np.rint(np.nan_to_num(x, nan=-1.0)).astype(np.int64)
+    yi = np.rint(np.nan_to_num(y, nan=-1.0)).astype(np.int64)
+    inside = (xi >= 0) & (yi >= 0) & (xi < w) & (yi < h)
+    v = labels[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
+    return np.where(inside, v, OUTSIDE).astype(np.uint8)
+
+
+#: Label of `_labels_at` outside the image.
+OUTSIDE = 255
+
+
+def label_shares(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, samples: int = 15, lo: float = 0.2,
+                 hi: float = 0.8) -> np.ndarray:
+    """Share of each pixel label along the middle of each rod.
+
+    Parameters
+    ----------
+    labels : (H, W) uint8 ndarray
+        Pixel classes of the frame (`detect.color.ColorDetector.classify`: 0 background, 1 + palette
+        index otherwise).
+    p1, p2 : (M, 2) float ndarray
+        Ends, px.
+    samples : int
+        Points on the axis between the fractions `lo` and `hi` of its length.
+
+    Returns
+    -------
+    (M, 256) float64 ndarray
+        Per rod, the share of its samples that carry each label (255: outside the image).
+    """
+    p1 = np.asarray(p1, dtype=np.float64)
+    p2 = np.asarray(p2, dtype=np.float64)
+    t = np.linspace(lo, hi, samples)
+    q = p1[:, None] + t[None, :, None] * (p2 - p1)[:, None]
+    lb = _labels_at(labels, q[..., 0], q[..., 1]).astype(np.int64)  # (M, S)
+    out = np.zeros((len(p1), 256))
+    np.add.at(out, (np.repeat(np.arange(len(p1)), samples), lb.ravel()), 1.0 / samples)
+    return out
+
+
+def check_classes(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, label: np.ndarray, allowed: np.ndarray, *,
+                  own_max: float = 0.3, other_min: float = 0.5, background_min: float = 0.6) -> np.ndarray:
+    """The pixel label each rod should carry: its own, unless the pixels along its middle say clearly that
+    it is something else — its own label on at most `own_max` of the samples of `label_shares` and one
+    label of `allowed` on at least `other_min` of them (`background_min` for the background, label 0).
+
+    Parameters
+    ----------
+    labels : (H, W) uint8 ndarray
+        Pixel classes (`label_shares`).
+    p1, p2 : (M, 2) float ndarray
+        Ends, px.
+    label : (M,) int ndarray
+        Each rod's pixel label (1 + palette index; 0 or negative: no check).
+    allowed : (K,) int ndarray
+        Labels a rod may change to (0: the background).
+
+    Returns
+    -------
+    (M,) int64 ndarray
+        The label of each rod (`label` where it stays).
+    """
+    label = np.asarray(label, dtype=np.int64)
+    allowed = np.asarray(allowed, dtype=np.int64).reshape(-1)
+    if len(label) == 0 or len(allowed) == 0:
+        return label.copy()
+    sh = label_shares(labels, p1, p2)
+    own = sh[np.arange(len(label)), np.clip(label, 0, 255)]
+    need = np.where(allowed == 0, background_min, other_min)
+    excess = sh[:, allowed] - need[None, :]
+    excess[allowed[None, :] == label[:, None]] = -np.inf
+    best = allowed[np.argmax(excess, axis=1)]
+    flip = (label > 0) & (own <= own_max) & (excess.max(axis=1) >= 0)
+    return np.where(flip, best, label)
+
+
+def refine_ends(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, label: np.ndarray, *, reach: float = 32.0,
+                step: float = 0.5, min_move: float = 2.5, gap: float = 1.5, after: float = 3.0,
+                min_share: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Move the rods' ends along the rod to where the pixels of its colour end (module docstring of
+    `refine_ends` in docs/keypoint.md: the network's ends are off by ~10 px along the rod for 5–8 % of the
+    rods, carried into a rod they touch or stopped short).
+
+    For each end, the pixel labels on the axis within ± `reach` of the end (every `step` px): the run of the
+    rod's own label (gaps up to `gap` px closed) that holds the end, or else the nearest one inside it, ends
+    at t_f. When background follows (at least 60 % of the next `after` px) the end is free and moves to t_f;
+    when another rod follows, the end may lie hidden under it and is only clipped into [t_f, the far edge of
+    that rod]. An end moves only by at least `min_move` px (the network is better than the labels at the
+    pixel level), and not at all when the run reaches the end of the window, the window leaves the image,
+    or less than `min_share` of the rod's middle carries its label.
+
+    Parameters
+    ----------
+    labels : (H, W) uint8 ndarray
+        Pixel classes (`label_shares`).
+    p1, p2 : (M, 2) float ndarray
+        Ends, px.
+    label : (M,) int ndarray
+        Each rod's pixel label (1 + palette index; a negative value: left alone).
+
+    Returns
+    -------
+    p1, p2 : (M, 2) float64 ndarray
+        The ends (new arrays).
+    kind : (M, 2) int8 ndarray
+        Per end: 0 not moved, 1 moved as a free end, 2 moved against an occluder.
+    """
+    p1 = np.array(p1, dtype=np.float64)
+    p2 = np.array(p2, dtype=np.float64)
+    label = np.asarray(label, dtype=np.int64)
+    m = len(p1)
+    kind = np.zeros((m, 2), np.int8)
+    if m == 0:
+        return p1, p2, kind
+    seg = p2 - p1
+    length = np.linalg.norm(seg, axis=1)
+    u = seg / np.maximum(length, 1e-9)[:, None]
+    cen = (p1 + p2) / 2
+    share = label_shares(labels, p1, p2, samples=13)[np.arange(m), np.clip(label, 0, 255)]
+    ok = (label > 0) & (length >= 8.0) & (share >= min_share)
+    # both ends at once: rows 0..m-1 the p1 ends (outward -u), m..2m-1 the p2 ends (+u)
+    uo = np.concatenate([-u, u])
+    c2 = np.concatenate([cen, cen])
+    te = np.concatenate([length, length]) / 2
+    lab2 = np.concatenate([label, label])
+    s = np.arange(-round(reach / step), round(reach / step) + 1) * step
+    j_e = len(s) // 2
+    t = te[:, None] + s[None, :]  # (2M, T) distance from the centre, outward
+    q = c2[:, None] + t[..., None] * uo[:, None]
+    lb = _labels_at(labels, q[..., 0], q[..., 1]).astype(np.int64)
+    lb[t < 0] = OUTSIDE
+    own = lb == lab2[:, None]
+    n, nt = own.shape
+    idx = np.broadcast_to(np.arange(nt), (n, nt))
+    last = np.maximum.accumulate(np.where(own, idx, -1), axis=1)  # last own sample at or before j
+    nxt = np.minimum.accumulate(np.where(own, idx, nt)[:, ::-1], axis=1)[:, ::-1]  # next at or after j
+    g = int(round(gap / step))
+    filled = own | ((last >= 0) & (nxt < nt) & (nxt - last - 1 <= g))
+    rows = np.arange(n)
+    # A: the end lies on the run: its outer end; B: outside: the nearest own sample inside
+    not_filled = ~filled
+    not_filled[:, :j_e + 1] = False
+    first_gap = np.where(not_filled.any(1), np.argmax(not_filled, axis=1), nt)
+    j_a = first_gap - 1
+    j_b = last[:, j_e]
+    on = filled[:, j_e]
+    j = np.where(on, j_a, j_b)
+    good = np.concatenate([ok, ok]) & (j >= 0) & np.where(on, first_gap < nt, True)
+    nb = int(round(after / step))
+    jj = np.clip(j, 0, nt - 1)
+    win = np.clip(jj[:, None] + 1 + np.arange(nb)[None], 0, nt - 1)
+    aft = lb[rows[:, None], win]
+    good &= (jj + nb < nt) & ~(aft == OUTSIDE).any(1)
+    tf = t[rows, jj]
+    free = (aft == 0).mean(1) >= 0.6
+    # occluder: the run of other rods' labels after t_f
+    stop = (lb == 0) | (lb == OUTSIDE) | own
+    stop &= idx > jj[:, None]
+    k = np.where(stop.any(1), np.argmax(stop, axis=1), nt)
+    occ_end = np.where(k - 1 > jj, t[rows, np.clip(k - 1, 0, nt - 1)], tf)
+    tnew = np.where(free, tf, np.clip(te, tf, np.maximum(occ_end, tf)))
+    move = good & (np.abs(tnew - te) >= min_move)
+    new = c2 + np.where(move, tnew, te)[:, None] * uo
+    p1 = np.where(move[:m, None], new[:m], p1)
+    p2 = np.where(move[m:, None], new[m:], p2)
+    kind[:, 0] = np.where(move[:m], np.where(free[:m], 1, 2), 0)
+    kind[:, 1] = np.where(move[m:], np.where(free[m:], 1, 2), 0)
+    return p1, p2, kind

@@ -105,3 +105,89 @@ def test_empty_input_background_and_arguments():
         refine_axis(img, q1, q2[:, :1], np.array([7.0]))
     with pytest.raises(ValueError, match="width"):
         refine_axis(img, q1, q2, np.array([7.0, 5.0]))
+
+
+# ---- refine_ends, check_classes, label_shares: on pixel-label images (0 background, 1 + palette index) ----
+
+def _band(labels, a, b, w, value):
+    """Paint a flat-capped rod of width w from a to b (px) with `value` into a label image."""
+    h, wd = labels.shape
+    yy, xx = np.mgrid[0:h, 0:wd]
+    p = np.stack([xx, yy], -1).astype(float) - a
+    L = np.linalg.norm(b - a)
+    u = (b - a) / L
+    along = p @ u
+    across = p @ np.array([-u[1], u[0]])
+    labels[(along >= 0) & (along <= L) & (np.abs(across) <= w / 2)] = value
+
+
+A, B = np.array([60.0, 80.0]), np.array([180.0, 130.0])
+U = (B - A) / np.linalg.norm(B - A)
+
+
+def test_free_ends_move_along_the_rod_to_where_its_colour_ends():
+    from detect.keypoint.refine import refine_ends
+
+    lab = np.zeros((240, 320), np.uint8)
+    _band(lab, A, B, 6, 3)
+    # one end carried 10 px past the rod's end, the other stopped 8 px short, a third rod only 1.5 px off
+    q1 = np.array([A - 10 * U, A + 1.5 * U])
+    q2 = np.array([B - 8 * U, B])
+    r1, r2, kind = refine_ends(lab, q1, q2, np.array([3, 3]))
+    assert np.linalg.norm(r1[0] - A) < 1.0 and np.linalg.norm(r2[0] - B) < 1.0
+    assert kind[0].tolist() == [1, 1]
+    # below min_move (2.5 px) nothing moves: the network is better than the labels at the pixel level
+    assert kind[1].tolist() == [0, 0] and np.allclose(r1[1], q1[1]) and np.allclose(r2[1], q2[1])
+    # the ends move along the rod only
+    for r, q in ((r1[0], q1[0]), (r2[0], q2[0])):
+        d = r - q
+        assert abs(d @ np.array([-U[1], U[0]])) < 1e-9
+    # a rod of another label, or one whose middle does not carry its label, is left alone
+    for label in (5, 0, -1):
+        s1, s2, k = refine_ends(lab, q1[:1], q2[:1], np.array([label]))
+        assert np.allclose(s1, q1[:1]) and np.allclose(s2, q2[:1]) and not k.any()
+
+
+def test_an_end_under_another_rod_is_only_clipped_into_that_rod():
+    from detect.keypoint.refine import refine_ends
+
+    lab = np.zeros((240, 320), np.uint8)
+    _band(lab, A, B, 6, 3)
+    # a black rod (label 9), 8 px wide, across the end B: B is hidden under it
+    n = np.array([-U[1], U[0]])
+    c = B - 2.0 * U
+    _band(lab, c - 30 * n, c + 30 * n, 8, 9)
+    near, far = np.linalg.norm(B - A) - 6.0, np.linalg.norm(B - A) + 2.0  # the black rod's edges on A's axis
+    cases = {"past the black rod": (10.0, far), "inside it": (0.0, None), "short of it": (-12.0, near)}
+    for name, (off, want) in cases.items():
+        q2 = B + off * U
+        r1, r2, kind = refine_ends(lab, A[None], q2[None], np.array([3]))
+        t = (r2[0] - A) @ U
+        if want is None:
+            assert kind[0, 1] == 0 and np.allclose(r2[0], q2), name
+        else:
+            assert kind[0, 1] == 2 and abs(t - want) <= 1.0, (name, t, want)
+        assert np.allclose(r1[0], A), name
+
+
+def test_check_classes_takes_the_colour_the_pixels_say():
+    from detect.keypoint.refine import check_classes, label_shares
+
+    lab = np.zeros((240, 320), np.uint8)
+    _band(lab, A, B, 6, 5)  # the pixels say colour 5 (label 5)
+    half = np.array([100.0, 200.0]), np.array([200.0, 200.0])
+    _band(lab, half[0], half[0] + [50, 0], 6, 3)  # half label 3, half label 4
+    _band(lab, half[0] + [50, 0], half[1], 6, 4)
+    p1 = np.array([A, A, half[0], [20.0, 220.0]])
+    p2 = np.array([B, B, half[1], [60.0, 225.0]])
+    sh = label_shares(lab, p1, p2)
+    assert sh.shape == (4, 256) and np.allclose(sh.sum(1), 1)
+    assert np.isclose(sh[0, 5], 1) and np.isclose(sh[3, 0], 1) and 0.4 < sh[2, 3] < 0.6
+    allowed = np.array([0, 3, 4, 5])
+    new = check_classes(lab, p1, p2, np.array([3, 5, 3, 3]), allowed)
+    # wrong colour -> the pixels' colour; right colour stays; half and half is not clear: stays; on the
+    # background: background (the caller drops it)
+    assert new.tolist() == [5, 5, 3, 0]
+    # only to allowed labels; a rod with no label is not checked
+    assert check_classes(lab, p1, p2, np.array([3, 5, 3, 3]), np.array([3, 4])).tolist() == [3, 5, 3, 3]
+    assert check_classes(lab, p1[:1], p2[:1], np.array([-1]), allowed).tolist() == [-1]

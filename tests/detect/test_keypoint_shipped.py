@@ -39,13 +39,22 @@ def test_shipped_model_is_small_and_knows_black_rods():
 
 
 #: What the shipped model measured on these frames (docs/keypoint.md), less a margin: a worse model fails.
-FLOOR_RECALL = 0.63
-FLOOR_PRECISION = 0.6
-CEIL_ERR_MEDIAN = 1.6  # px
-FLOOR_BLACK_RECALL = 0.78
-#: What the decoding defaults gained on these frames (docs/keypoint.md), less a margin.
+FLOOR_RECALL = 0.76
+FLOOR_PRECISION = 0.7
+CEIL_ERR_MEDIAN = 1.32  # px
+FLOOR_BLACK_RECALL = 0.8
+#: What the wider snapping and the centre-line refinement gained on these frames (docs/keypoint.md; measured
+#: with the earlier threshold 0.3 and without the colour check), less a margin.
 GAIN_RECALL = 0.015
 GAIN_ERR_MEDIAN = 0.1  # px
+#: What the colour check (class check, dropping rods the pixels call background or black, ends moved along
+#: the rod to where its colour ends) gained at the same threshold, and the new defaults (threshold 0.25 and
+#: the colour check) over the earlier ones (0.3, no check); docs/keypoint.md; less a margin.
+COLOUR_GAIN_RECALL = 0.03
+COLOUR_GAIN_PRECISION = 0.06
+COLOUR_GAIN_P95 = 0.3  # px
+DEFAULTS_GAIN_RECALL = 0.05
+DEFAULTS_GAIN_PRECISION = 0.015
 
 
 def _metrics(heldout):
@@ -72,14 +81,19 @@ def test_issue_targets_on_held_out_frames(heldout):
     assert metrics.err_median <= 1.0, metrics
 
 
+def _detect(frames, exp, **kw):
+    return detect_frames_keypoint([f.image for f in frames], palette=exp.palette, device="cpu", **kw)
+
+
 def test_wider_snapping_and_the_image_refinement_pay(heldout):
-    # the decoding defaults (ends snapped within 12 px to end-heatmap peaks >= 0.2, the centre line refined
-    # on the image) against the earlier ones (6 px, 0.3, no refinement) and against no refinement alone
-    exp, frames, dets = heldout
-    images = [f.image for f in frames]
-    old = detect_frames_keypoint(images, palette=exp.palette, device="cpu", snap_radius=6.0, end_threshold=0.3,
-                                 refine=False)
-    unrefined = detect_frames_keypoint(images, palette=exp.palette, device="cpu", refine=False)
+    # the decoding (ends snapped within 12 px to end-heatmap peaks >= 0.2, the centre line refined on the
+    # image) against the earlier one (6 px, 0.3, no refinement) and against no refinement alone, all at the
+    # threshold 0.3 and without the colour check (where it was measured)
+    exp, frames, _ = heldout
+    base = {"threshold": 0.3, "color_check": False}
+    dets = _detect(frames, exp, **base)
+    old = _detect(frames, exp, snap_radius=6.0, end_threshold=0.3, refine=False, **base)
+    unrefined = _detect(frames, exp, refine=False, **base)
     new, m_old, m_unref = (detection_metrics(truth_table(frames), detections_table(d), tracked=exp.palette.tracked)
                            for d in (dets, old, unrefined))
     assert new.recall >= m_old.recall + GAIN_RECALL, (new, m_old)
@@ -90,6 +104,22 @@ def test_wider_snapping_and_the_image_refinement_pay(heldout):
         la = np.hypot(a["x2"] - a["x1"], a["y2"] - a["y1"])
         lb = np.hypot(b["x2"] - b["x1"], b["y2"] - b["y1"])
         assert np.all(la >= lb - 1e-3) and np.median(la - lb) < 0.05
+
+
+def test_the_colour_check_pays(heldout):
+    # the defaults (threshold 0.25, colour check) against no colour check at the same threshold and
+    # against the earlier defaults (threshold 0.3, no colour check)
+    exp, frames, dets = heldout
+    new = _metrics(heldout)
+    unchecked, earlier = (detection_metrics(truth_table(frames), detections_table(_detect(frames, exp, **kw)),
+                                            tracked=exp.palette.tracked)
+                          for kw in ({"color_check": False}, {"threshold": 0.3, "color_check": False}))
+    assert new.recall >= unchecked.recall + COLOUR_GAIN_RECALL, (new, unchecked)
+    assert new.precision >= unchecked.precision + COLOUR_GAIN_PRECISION, (new, unchecked)
+    assert new.err_p95 <= unchecked.err_p95 - COLOUR_GAIN_P95, (new, unchecked)
+    assert new.recall >= earlier.recall + DEFAULTS_GAIN_RECALL, (new, earlier)
+    assert new.precision >= earlier.precision + DEFAULTS_GAIN_PRECISION, (new, earlier)
+    assert new.err_median <= earlier.err_median + 0.02, (new, earlier)
 
 
 def test_black_rods_are_their_own_class(heldout):
@@ -116,7 +146,7 @@ def test_output_table_is_that_of_the_colour_detector(heldout):
     t = dets[0]
     assert tuple(t.columns) == COLUMNS == ("color", "x1", "y1", "x2", "y2", "width", "score")
     assert t["color"].dtype == np.int16 and all(t[k].dtype == np.float32 for k in COLUMNS[1:])
-    assert np.all((t["score"] >= 0.3) & (t["score"] <= 1))
+    assert np.all((t["score"] >= 0.25) & (t["score"] <= 1))
     # widths of thin (red … yellow) and thick (orange … lilac) rods differ as in the experiment (0.75 vs 1.35 mm)
     thin = np.median(t["width"][t["color"] < 4])
     thick = np.median(t["width"][(t["color"] >= 4) & (t["color"] < 8)])
