@@ -4,9 +4,11 @@ Renders held-out frames of the mixture preset (the "test" seed stream, never use
 detector: the best-of-N frames per second (wall clock, one process) and the accuracy of
 `tracker.evaluate.detection_metrics` on the same frames (recall, precision, median and 95th-percentile
 endpoint error of the matched rods, px). The keypoint detector is timed with 1 and 2 torch threads and with
-batches of 1 and 4 frames, its network alone too, and (1 thread, batch 1) without the image refinement of
-the centre line and with the earlier decoding (ends snapped within 6 px to end peaks >= 0.3, no
-refinement). The reference row (sorting 2·10⁶ floats with numpy) is measured in the same run: on a shared
+batches of 1 and 4 frames, its network alone too, and (1 thread, batch 1) without the colour check (the
+earlier defaults: threshold 0.3, no check of the rods' colours against the palette's colour model and no
+ends moved along the rod), without the image refinement (neither across nor along the rod), and with the
+earlier decoding (threshold 0.3, ends snapped within 6 px to end peaks >= 0.3, no refinement, no colour
+check). The reference row (sorting 2·10⁶ floats with numpy) is measured in the same run: on a shared
 machine compare ratios to it, not absolute times.
 
 Usage:  python benchmarks/keypoint.py [--frames 4] [--repeat 3] [--model detect/keypoint/model_v1.pt]
@@ -97,11 +99,14 @@ def main(argv: list[str] | None = None) -> int:
         t = best_of(lambda: run_network(batch[:1], model=model, device="cpu"), args.repeat)
         rows.append((f"  network alone, {threads} thread(s), 1 frame", t, ""))
         if threads == 1:
-            # the decoding before issue 11's second round: ends snapped within 6 px to end peaks >= 0.3, no
-            # refinement of the centre line on the image
-            for name, kw in (("  without the image refinement", {"refine": False}),
+            # the decoding without the colour check (the defaults before issue 11's third round), without the
+            # refinement on the image, and before the second round: ends snapped within 6 px to end peaks >= 0.3,
+            # no refinement of the centre line on the image
+            for name, kw in (("  without the colour check (thr 0.3)", {"threshold": 0.3, "color_check": False}),
+                             ("  without the image refinement", {"refine": False}),
                              ("  earlier decoding (6 px, 0.3, unrefined)",
-                              {"refine": False, "snap_radius": 6.0, "end_threshold": 0.3})):
+                              {"threshold": 0.3, "color_check": False, "refine": False, "snap_radius": 6.0,
+                               "end_threshold": 0.3})):
                 holder = {}
 
                 def run(holder=holder, kw=kw):

@@ -22,6 +22,8 @@ cell); the image pins the centre line down. For each rod (numpy, all rods of a f
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 __all__ = ["local_background", "refine_axis"]
@@ -134,7 +136,8 @@ def refine_axis(image: np.ndarray, p1: np.ndarray, p2: np.ndarray, width: np.nda
     pts = p1[:, None] + fr[None, :, None] * seg[:, None]
     col, inside = _bilinear(img, pts[..., 0], pts[..., 1])
     col = np.where(inside[..., None], col, np.nan)
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a rod whose middle lies outside the frame: NaN
         rodc = np.nanmedian(col, axis=1) if inside.any() else np.full((m, 3), np.nan)
     cen = (p1 + p2) / 2
     d = rodc - bg_at(cen[:, 0], cen[:, 1])

@@ -191,3 +191,15 @@ def test_check_classes_takes_the_colour_the_pixels_say():
     # only to allowed labels; a rod with no label is not checked
     assert check_classes(lab, p1, p2, np.array([3, 5, 3, 3]), np.array([3, 4])).tolist() == [3, 5, 3, 3]
     assert check_classes(lab, p1[:1], p2[:1], np.array([-1]), allowed).tolist() == [-1]
+
+
+def test_a_rod_outside_the_frame_is_left_alone_without_a_warning():
+    # a candidate whose middle lies outside the frame has no colour: refine_axis leaves it (pytest turns the
+    # All-NaN RuntimeWarning of nanmedian into an error, so this fails if that warning escapes)
+    img = _frame(RODS)
+    p1 = np.array([[-60.0, -40.0], RODS[0][0]])
+    p2 = np.array([[-20.0, -45.0], RODS[0][1]])
+    r1, r2, moved = refine_axis(img, p1[:1], p2[:1], np.array([6.0]))
+    assert not moved.any() and np.allclose(r1, p1[:1]) and np.allclose(r2, p2[:1])
+    r1, r2, moved = refine_axis(img, p1, p2, np.array([6.0, 7.0]))
+    assert moved.tolist() == [False, True]
