@@ -18,6 +18,18 @@ cell); the image pins the centre line down. For each rod (numpy, all rods of a f
    that exceeds w/2 + 2 px. The positions along the axis (the rod's length) are left as the network gives
    them: on rendered frames the half-rise point of the colour along the axis lies up to several px past the
    true end for the dark rods (their shadow continues their colour), more than the network's error there.
+
+With the frame's pixel labels from the palette's colour model (`detect.color.ColorDetector.classify`: 0
+background, 1 + palette index), two checks of the network's rods against the image:
+
+4. **Class** (`check_classes`): a rod whose middle carries its own label on at most 30 % of 15 samples and
+   another label (a colour, or the background) on at least 50 % (60 % for the background) takes that label;
+   the caller drops it where that is the background or a colour it does not report.
+5. **Ends along the rod** (`refine_ends`): the end moves to where the run of the rod's label ends, when
+   that is at least 2.5 px from the network's end and background follows; when another rod follows, the end
+   may be hidden under it and is only clipped into that rod. This fixes the network's gross errors along
+   the rod (an end carried ~10 px into a rod it touches, or stopped short), not its pixel-level noise: the
+   labels are coarser than the network there.
 """
 
 from __future__ import annotations
@@ -26,7 +38,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["local_background", "refine_axis"]
+__all__ = ["check_classes", "label_shares", "local_background", "refine_axis", "refine_ends"]
 
 #: Shrink factor of `local_background`.
 BG_FACTOR = 8
@@ -266,9 +278,9 @@ def check_classes(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, label: np.
 def refine_ends(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, label: np.ndarray, *, reach: float = 32.0,
                 step: float = 0.5, min_move: float = 2.5, gap: float = 1.5, after: float = 3.0,
                 min_share: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Move the rods' ends along the rod to where the pixels of its colour end (module docstring of
-    `refine_ends` in docs/keypoint.md: the network's ends are off by ~10 px along the rod for 5–8 % of the
-    rods, carried into a rod they touch or stopped short).
+    """Move the rods' ends along the rod to where the pixels of its colour end (module docstring, step 5:
+    the network's ends are off by ~10 px along the rod for 5–8 % of the rods, carried into a rod they touch
+    or stopped short; docs/keypoint.md).
 
     For each end, the pixel labels on the axis within ± `reach` of the end (every `step` px): the run of the
     rod's own label (gaps up to `gap` px closed) that holds the end, or else the nearest one inside it, ends
