@@ -71,7 +71,7 @@ def _impl(module: str, name: str) -> Callable[..., Any]:
 # The wrappers below have the signatures of the implementations (tests/detect/test_keypoint_lazy.py checks
 # that they agree), so that `help()` and editors show the real options without importing torch.
 def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os.PathLike | Any | None = None,
-                         device: str | Any | None = None, threshold: float = 0.25, end_threshold: float = 0.2,
+                         device: str | Any | None = None, threshold: float = 0.3, end_threshold: float = 0.2,
                          snap_radius: float = 12.0, refine: bool = True, color_check: bool = True,
                          expected: int | None = None, include_untracked: bool = False) -> Table:
     """Detect the rods of one BGR frame with the keypoint model; see `detect.keypoint.infer`.
@@ -87,7 +87,7 @@ def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os
 
 def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                            model: str | os.PathLike | Any | None = None, device: str | Any | None = None,
-                           batch_size: int = 4, threshold: float = 0.25, end_threshold: float = 0.2,
+                           batch_size: int = 4, threshold: float = 0.3, end_threshold: float = 0.2,
                            snap_radius: float = 12.0, refine: bool = True, color_check: bool = True,
                            expected: int | None = None, include_untracked: bool = False) -> list[Table]:
     """Detect the rods of many frames in batches (device auto: cuda when available); see

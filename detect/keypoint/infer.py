@@ -184,7 +184,7 @@ def run_network(images: np.ndarray, *, model: str | os.PathLike | KeypointModel 
 
 def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                            model: str | os.PathLike | KeypointModel | None = None,
-                           device: str | torch.device | None = None, batch_size: int = 4, threshold: float = 0.25,
+                           device: str | torch.device | None = None, batch_size: int = 4, threshold: float = 0.3,
                            end_threshold: float = 0.2, snap_radius: float = 12.0, refine: bool = True,
                            color_check: bool = True, expected: int | None = None,
                            include_untracked: bool = False) -> list[Table]:
@@ -236,6 +236,7 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
     engine = _get_engine(model, resolve_device(device))
     km = engine.model
     wanted, to_pal = _class_map(km, palette, include_untracked)
+    main_group = np.asarray(km.net.groups) == 0
     colours = _color_detector(json.dumps(palette.to_dict(), sort_keys=True)) if color_check and palette.tracked \
         else None
     pending: list[tuple[int, np.ndarray]] = []
@@ -256,10 +257,11 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                 if refine and len(r["cls"]):
                     r["p1"], r["p2"], _ = refine_axis(im, r["p1"], r["p2"], r["width"])
                     if labels is not None:
-                        # tracked colours only: black rods are many and touch one another, so a run of
-                        # black pixels does not end where one black rod does
+                        # not for the classes of the model's second regression group (black): black rods
+                        # are many and touch one another, so a run of black pixels does not end where one
+                        # black rod does
                         pal = to_pal[r["cls"]]
-                        own = np.where(np.isin(pal, palette.tracked), pal + 1, -1)
+                        own = np.where(main_group[r["cls"]] & (pal >= 0), pal + 1, -1)
                         r["p1"], r["p2"], _ = refine_ends(labels, r["p1"], r["p2"], own)
                 results[k] = _table(r, to_pal, expected)
         pending.clear()
@@ -276,7 +278,7 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
 
 
 def detect_rods_keypoint(image: np.ndarray, *, palette: Palette, model: str | os.PathLike | KeypointModel | None = None,
-                         device: str | torch.device | None = None, threshold: float = 0.25,
+                         device: str | torch.device | None = None, threshold: float = 0.3,
                          end_threshold: float = 0.2, snap_radius: float = 12.0, refine: bool = True,
                          color_check: bool = True, expected: int | None = None,
                          include_untracked: bool = False) -> Table:

@@ -25,8 +25,9 @@ background, 1 + palette index), two checks of the network's rods against the ima
 4. **Class** (`check_classes`): a rod whose middle carries its own label on at most 30 % of 15 samples and
    another label (a colour, or the background) on at least 50 % (60 % for the background) takes that label;
    the caller drops it where that is the background or a colour it does not report.
-5. **Ends along the rod** (`refine_ends`): the end moves to where the run of the rod's label ends, when
-   that is at least 2.5 px from the network's end and background follows; when another rod follows, the end
+5. **Ends along the rod** (`refine_ends`): the end moves to where the run of the rod's label ends (plus
+   the frame's median offset of the network's free ends beyond it), when that is at least 2.5 px farther
+   out or 5 px farther in than the network's end and background follows; when another rod follows, the end
    may be hidden under it and is only clipped into that rod. This fixes the network's gross errors along
    the rod (an end carried ~10 px into a rod it touches, or stopped short), not its pixel-level noise: the
    labels are coarser than the network there.
@@ -276,19 +277,24 @@ def check_classes(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, label: np.
 
 
 def refine_ends(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, label: np.ndarray, *, reach: float = 32.0,
-                step: float = 0.5, min_move: float = 2.5, gap: float = 1.5, after: float = 3.0,
-                min_share: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                step: float = 0.5, min_move: float = 2.5, min_move_in: float = 5.0, gap: float = 1.5,
+                after: float = 3.0, min_share: float = 0.5, calibrate: bool = True,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Move the rods' ends along the rod to where the pixels of its colour end (module docstring, step 5:
     the network's ends are off by ~10 px along the rod for 5–8 % of the rods, carried into a rod they touch
     or stopped short; docs/keypoint.md).
 
     For each end, the pixel labels on the axis within ± `reach` of the end (every `step` px): the run of the
     rod's own label (gaps up to `gap` px closed) that holds the end, or else the nearest one inside it, ends
-    at t_f. When background follows (at least 60 % of the next `after` px) the end is free and moves to t_f;
-    when another rod follows, the end may lie hidden under it and is only clipped into [t_f, the far edge of
-    that rod]. An end moves only by at least `min_move` px (the network is better than the labels at the
-    pixel level), and not at all when the run reaches the end of the window, the window leaves the image,
-    or less than `min_share` of the rod's middle carries its label.
+    at t_f. When background follows (at least 60 % of the next `after` px) the end is free and moves to
+    t_f + b; when another rod follows, the end may lie hidden under it and is only clipped into [t_f, the far
+    edge of that rod + b]. b (`calibrate`) is the median over the frame's free ends of the network's end
+    beyond t_f (0 with fewer than 10; at most ± 5 px): where the image is blurred the colour's run stops a
+    little short of the end. An end moves out only by at least `min_move` px and in by at least
+    `min_move_in` px (the network is better than the labels at the pixel level; on real frames the colour
+    model often stops short of the tip, so the bar is higher inwards), and not at all when the run reaches
+    the end of the window, the window leaves the image, or less than `min_share` of the rod's middle carries
+    its label.
 
     Parameters
     ----------
@@ -359,8 +365,13 @@ def refine_ends(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, label: np.nd
     stop &= idx > jj[:, None]
     k = np.where(stop.any(1), np.argmax(stop, axis=1), nt)
     occ_end = np.where(k - 1 > jj, t[rows, np.clip(k - 1, 0, nt - 1)], tf)
-    tnew = np.where(free, tf, np.clip(te, tf, np.maximum(occ_end, tf)))
-    move = good & (np.abs(tnew - te) >= min_move)
+    # where the colour's run ends against the background may lie a little inside the true end (a blurred
+    # image): the offset is the median over the frame's free ends (at least 10) of the network's end beyond
+    # the run's (the network has no such bias), at most ± 5 px
+    cal = good & free
+    bias = float(np.clip(np.median(te[cal] - tf[cal]), -5.0, 5.0)) if calibrate and cal.sum() >= 10 else 0.0
+    tnew = np.where(free, tf + bias, np.clip(te, tf, np.maximum(occ_end, tf) + max(bias, 0.0)))
+    move = good & np.where(tnew < te, te - tnew >= min_move_in, tnew - te >= min_move)
     new = c2 + np.where(move, tnew, te)[:, None] * uo
     p1 = np.where(move[:m, None], new[:m], p1)
     p2 = np.where(move[m:, None], new[m:], p2)

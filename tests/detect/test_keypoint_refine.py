@@ -203,3 +203,32 @@ def test_a_rod_outside_the_frame_is_left_alone_without_a_warning():
     assert not moved.any() and np.allclose(r1, p1[:1]) and np.allclose(r2, p2[:1])
     r1, r2, moved = refine_axis(img, p1, p2, np.array([6.0, 7.0]))
     assert moved.tolist() == [False, True]
+
+
+def test_the_run_ends_are_calibrated_on_the_frames_free_ends():
+    from detect.keypoint.refine import refine_ends
+
+    # 12 rods whose colour stops 3 px short of each end (a blurred image), with the network right at the
+    # ends; a 13th whose second end the network put 9 px short
+    lab = np.zeros((400, 400), np.uint8)
+    p1, p2, runs = [], [], []
+    for k in range(13):
+        a = np.array([30.0, 20.0 + 28 * k])
+        b = a + [200.0, 8.0]
+        u = (b - a) / np.linalg.norm(b - a)
+        _band(lab, a + 3 * u, b - 3 * u, 6, 3)
+        p1.append(a)
+        p2.append(b - 9 * u if k == 12 else b)
+        runs.append((a, b))
+    p1, p2 = np.array(p1), np.array(p2)
+    r1, r2, kind = refine_ends(lab, p1, p2, np.full(13, 3))
+    # the offset (3 px) is learnt from the free ends: the 12 right rods do not move, the short end moves to
+    # the run's end + 3 px, i.e. the true end
+    assert not kind[:12].any() and np.allclose(r1[:12], p1[:12]) and np.allclose(r2[:12], p2[:12])
+    assert kind[12].tolist() == [0, 1]
+    assert np.linalg.norm(r2[12] - runs[12][1]) < 1.0
+    # without the calibration the 12 rods' ends move in by 3 px only where that reaches min_move_in
+    s1, s2, k2 = refine_ends(lab, p1, p2, np.full(13, 3), calibrate=False, min_move_in=2.5)
+    assert k2[:12].all()
+    assert np.allclose(np.linalg.norm(s1[:12] - p1[:12], axis=1), 3.0, atol=1.1)  # pixel-sampled labels
+    assert np.linalg.norm(s2[12] - runs[12][1]) > 2.0

@@ -39,8 +39,8 @@ def test_shipped_model_is_small_and_knows_black_rods():
 
 
 #: What the shipped model measured on these frames (docs/keypoint.md), less a margin: a worse model fails.
-FLOOR_RECALL = 0.76
-FLOOR_PRECISION = 0.7
+FLOOR_RECALL = 0.74
+FLOOR_PRECISION = 0.76
 CEIL_ERR_MEDIAN = 1.32  # px
 FLOOR_BLACK_RECALL = 0.8
 #: What the wider snapping and the centre-line refinement gained on these frames (docs/keypoint.md; measured
@@ -48,13 +48,13 @@ FLOOR_BLACK_RECALL = 0.8
 GAIN_RECALL = 0.015
 GAIN_ERR_MEDIAN = 0.1  # px
 #: What the colour check (class check, dropping rods the pixels call background or black, ends moved along
-#: the rod to where its colour ends) gained at the same threshold, and the new defaults (threshold 0.25 and
-#: the colour check) over the earlier ones (0.3, no check); docs/keypoint.md; less a margin.
+#: the rod to where its colour ends) gained on these frames (docs/keypoint.md), less a margin; and what the
+#: threshold 0.25 trades (recall for precision).
 COLOUR_GAIN_RECALL = 0.03
 COLOUR_GAIN_PRECISION = 0.06
-COLOUR_GAIN_P95 = 0.3  # px
-DEFAULTS_GAIN_RECALL = 0.05
-DEFAULTS_GAIN_PRECISION = 0.015
+COLOUR_GAIN_P95 = 0.1  # px
+LOW_THRESHOLD_GAIN_RECALL = 0.015
+LOW_THRESHOLD_LOSS_PRECISION = 0.04
 
 
 def _metrics(heldout):
@@ -107,19 +107,23 @@ def test_wider_snapping_and_the_image_refinement_pay(heldout):
 
 
 def test_the_colour_check_pays(heldout):
-    # the defaults (threshold 0.25, colour check) against no colour check at the same threshold and
-    # against the earlier defaults (threshold 0.3, no colour check)
+    # the defaults (colour check) against no colour check (the earlier defaults), and the threshold 0.25
+    # with the check: more recall for less precision
     exp, frames, dets = heldout
     new = _metrics(heldout)
-    unchecked, earlier = (detection_metrics(truth_table(frames), detections_table(_detect(frames, exp, **kw)),
-                                            tracked=exp.palette.tracked)
-                          for kw in ({"color_check": False}, {"threshold": 0.3, "color_check": False}))
+    unchecked, low = (detection_metrics(truth_table(frames), detections_table(_detect(frames, exp, **kw)),
+                                        tracked=exp.palette.tracked)
+                      for kw in ({"color_check": False}, {"threshold": 0.25}))
     assert new.recall >= unchecked.recall + COLOUR_GAIN_RECALL, (new, unchecked)
     assert new.precision >= unchecked.precision + COLOUR_GAIN_PRECISION, (new, unchecked)
     assert new.err_p95 <= unchecked.err_p95 - COLOUR_GAIN_P95, (new, unchecked)
-    assert new.recall >= earlier.recall + DEFAULTS_GAIN_RECALL, (new, earlier)
-    assert new.precision >= earlier.precision + DEFAULTS_GAIN_PRECISION, (new, earlier)
-    assert new.err_median <= earlier.err_median + 0.02, (new, earlier)
+    assert new.err_median <= unchecked.err_median + 0.02, (new, unchecked)
+    assert low.recall >= new.recall + LOW_THRESHOLD_GAIN_RECALL, (low, new)
+    assert low.precision >= new.precision - 2 * LOW_THRESHOLD_LOSS_PRECISION, (low, new)
+    assert low.precision <= new.precision - LOW_THRESHOLD_LOSS_PRECISION, (low, new)
+    # the check drops rods and changes classes but adds none: every rod it reports is one the network
+    # decoded at the threshold (here: no more rods than without it)
+    assert new.n_detections <= unchecked.n_detections
 
 
 def test_black_rods_are_their_own_class(heldout):
@@ -146,7 +150,7 @@ def test_output_table_is_that_of_the_colour_detector(heldout):
     t = dets[0]
     assert tuple(t.columns) == COLUMNS == ("color", "x1", "y1", "x2", "y2", "width", "score")
     assert t["color"].dtype == np.int16 and all(t[k].dtype == np.float32 for k in COLUMNS[1:])
-    assert np.all((t["score"] >= 0.25) & (t["score"] <= 1))
+    assert np.all((t["score"] >= 0.3) & (t["score"] <= 1))
     # widths of thin (red … yellow) and thick (orange … lilac) rods differ as in the experiment (0.75 vs 1.35 mm)
     thin = np.median(t["width"][t["color"] < 4])
     thick = np.median(t["width"][(t["color"] >= 4) & (t["color"] < 8)])
