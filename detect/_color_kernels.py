@@ -16,11 +16,6 @@ TOUT_PX = 5.0
 # weight of a Hough band's points in its 2 px flanks against the band (so that a band does not straddle two
 # parallel rods); _color_reference.hough_scores uses the same
 FLANK_PENALTY = 1.0
-#: Longest stretch (in rod widths) past a rod's class along its axis that another class may hold at a free end:
-#: the rod's own rim (a shaded tip read as a darker colour); a rod crossing there spans at least its width.
-RIM = 0.5
-#: Largest distance from the background colour (in units of the rod's) of the pixels past such an end.
-WALL_G = 0.25
 
 # --------------------------------------------------------------------------------------------------------
 # pixel classification
@@ -1153,49 +1148,6 @@ def _fraction(c, bg, d, dd):
 
 
 @njit(cache=True, nogil=True)
-def _cap_end(image, labels, ex, ey, vx, vy, nx, ny, w, tin, tout, bg, dd):
-    """Silhouette end (px along the axis from the end at (ex, ey), direction (vx, vy)) of an end that is not
-    free by the mixing line: every pixel on the axis past it, to tout - 1 px, must be of the background class;
-    g = |colour - bg| / sqrt(dd) (capped at 1: the rod colour reads 1, the wall 0, a dark rim past the
-    rod's class 1), averaged on three lines ±w/8, must fall below 0.5 at the end and stay below it to tout:
-    the end is the last half-fall point, which must lie past 0.5 px inside the end. 1e18 when it does not
-    hold.
-    """
-    tt = 0.5
-    while tt <= tout - 1.0:
-        v = _label_at(labels, ex + tt * vx, ey + tt * vy)
-        if v != 0 and (tt > RIM * w or v == 255):
-            return 1e18
-        tt += 1.0
-    nt = int((tin + tout) / 0.5) + 1
-    norm = math.sqrt(dd)
-    c = np.empty(3)
-    g = np.empty(nt)
-    last = -1
-    for j in range(nt):
-        tt = -tin + 0.5 * j
-        gsum = 0.0
-        for lat in (-0.125, 0.0, 0.125):
-            if not _sample(image, ex + tt * vx + lat * w * nx, ey + tt * vy + lat * w * ny, c):
-                return 1e18
-            dist = math.sqrt((c[0] - bg[0]) ** 2 + (c[1] - bg[1]) ** 2 + (c[2] - bg[2]) ** 2)
-            gsum += min(dist / norm, 1.0)
-        g[j] = gsum / 3.0
-        if g[j] >= 0.5:
-            last = j
-    if last < 0 or last == nt - 1:
-        return 1e18
-    cross = -tin + 0.5 * last + 0.5 * (g[last] - 0.5) / (g[last] - g[last + 1])
-    if cross < -0.5 or cross > RIM * w + 1.0:
-        return 1e18
-    # past the rim the wall: no shadow, no dark object
-    for j in range(last + 1, nt):
-        if -tin + 0.5 * j >= cross + 1.5 and g[j] >= WALL_G:
-            return 1e18
-    return cross
-
-
-@njit(cache=True, nogil=True)
 def refine_rods(image, labels, rods, lab, wall, resid, out):
     """Refine rods to sub-pixel accuracy on the image profile and measure their width and support.
 
@@ -1369,19 +1321,6 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
                     break
                 tt += 1.0
             if not free:
-                # a dark end cap (the rounded tip in shade, a dark rim): past the rod's class the colour leaves
-                # the mixing line, then the wall follows; the silhouette ends where the colour reaches the wall
-                shift = _cap_end(image, labels, ex, ey, vx, vy, nx, ny, w, tin, tout, bg, dd)
-                if shift > w + 2.0:
-                    continue
-                if end == 0:
-                    x1 = ex + shift * vx
-                    y1 = ey + shift * vy
-                    out[i, 7] += 2.0
-                else:
-                    x2 = ex + shift * vx
-                    y2 = ey + shift * vy
-                    out[i, 7] += 4.0
                 continue
             acc = 0.0
             ok = True

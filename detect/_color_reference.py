@@ -13,9 +13,6 @@ from scipy import ndimage
 
 #: How far past a rod's silhouette end (beyond half its width, px) an end is checked to be free.
 TOUT_PX = 5.0
-#: `_color_kernels.RIM` and `_color_kernels.WALL_G` (the rim of a free end, the wall past it).
-RIM = 0.5
-WALL_G = 0.25
 
 def _seqsum(a: np.ndarray) -> float:
     """Left-to-right sum (the kernels' order)."""
@@ -463,36 +460,6 @@ def _fraction(c, bg, d, dd):
     return min(max(float(f), 0.0), 1.0)
 
 
-def _cap_end(image, labels, ex, ey, vx, vy, nx, ny, w, tin, tout, bg, dd):
-    """`_color_kernels._cap_end`; None where it gives 1e18."""
-    tts = np.arange(0.5, tout - 1.0 + 1e-12, 1.0)
-    v = _label_at(labels, ex + tts * vx, ey + tts * vy)
-    if np.any((v != 0) & ((tts > RIM * w) | (v == 255))):
-        return None
-    nt = int((tin + tout) / 0.5) + 1
-    g = np.empty(nt)
-    for j in range(nt):
-        tj = -tin + 0.5 * j
-        vals = []
-        for latf in (-0.125, 0.0, 0.125):
-            c = _sample(image, ex + tj * vx + latf * w * nx, ey + tj * vy + latf * w * ny)
-            if c is None:
-                return None
-            vals.append(min(math.sqrt(float(np.sum((c - bg) ** 2))) / math.sqrt(dd), 1.0))
-        g[j] = (vals[0] + vals[1] + vals[2]) / 3.0
-    above = np.nonzero(g >= 0.5)[0]
-    if not len(above) or above[-1] == nt - 1:
-        return None
-    j = above[-1]  # the last fall below 0.5, after which g stays below it
-    shift = -tin + 0.5 * j + 0.5 * (g[j] - 0.5) / (g[j] - g[j + 1])
-    if shift < -0.5 or shift > RIM * w + 1.0:
-        return None
-    tj = -tin + 0.5 * np.arange(nt)
-    if np.any((np.arange(nt) > j) & (tj >= shift + 1.5) & (g >= WALL_G)):
-        return None
-    return shift
-
-
 def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
     """`_color_kernels.refine_rods`: (M, 8) x1, y1, x2, y2, width, coverage, occluded, refined flags."""
     out = np.zeros((len(rods), 8))
@@ -595,15 +562,6 @@ def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
                     break
                 tt += 1.0
             if not free:
-                shift = _cap_end(image, labels, ex, ey, vx, vy, nx, ny, w, tin, tout, bg, dd)
-                if shift is None or shift > w + 2.0:
-                    continue
-                if end == 0:
-                    x1, y1 = ex + shift * vx, ey + shift * vy
-                    out[i, 7] += 2.0
-                else:
-                    x2, y2 = ex + shift * vx, ey + shift * vy
-                    out[i, 7] += 4.0
                 continue
             acc = []
             ok = True

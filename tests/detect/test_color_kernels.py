@@ -307,57 +307,6 @@ def test_refine_rods_end_is_not_pulled_by_a_faint_shadow():
     assert abs(out[0, 2] - 110.0) < 0.4
 
 
-def _rim_image(rim_rgb, *, rim_px=4.0, beyond_px=0.0):
-    """A capsule from (20.3, 40) to (110, 40), 7 px wide, whose last `rim_px` px (x > 110 - rim_px) are
-    `rim_rgb` (a shaded tip), then `beyond_px` px more of that colour past the tip (a dark object there);
-    with the labels a classifier gives it: the rod's class up to the rim, background elsewhere."""
-    p1, p2 = (20.3, 40.0), (110.0, 40.0)
-    img, cover = _capsule_image(p1, p2, 7.0, blur=0.0)
-    dark = np.zeros(img.shape[:2], bool)
-    dark[:, int(round(110.0 - rim_px)) + 1:] = True
-    fill = cover.copy()
-    if beyond_px:
-        fill[37:44, 110:int(110 + beyond_px)] = 1.0
-    img = np.where(dark[..., None], (1 - fill)[..., None] * np.array((152.0, 150, 145))
-                   + fill[..., None] * np.array(rim_rgb, float), img.astype(float))
-    img = np.clip(np.rint(cv2.GaussianBlur(img, (0, 0), 1.0)), 0, 255).astype(np.uint8)
-    labels = np.where((cover > 0.5) & ~dark, 1, 0).astype(np.uint8)
-    return img, labels, labels.copy()
-
-
-@pytest.mark.parametrize("rim_class", [0, 3])
-def test_refine_rods_places_a_free_end_past_a_dark_rim(rim_class):
-    """Real rods end in a shaded tip: past the rod's class 2-5 px darker than the rod (read as wall or as a
-    darker colour: red tips as brown, blue ones as black), then the wall. The end is free and lies at the
-    outer edge of the rim (within 0.5 px of the tip), not 4 px inside it where the class stops."""
-    img, labels, _ = _rim_image((40, 30, 50))
-    if rim_class:
-        rim = (labels == 0) & (np.abs(img.astype(int) - (40, 30, 50)).sum(-1) < 60)
-        labels[rim] = rim_class  # the rim classed as another colour, shorter than half a width
-    rods = np.array([[21.0, 40.0, 106.0, 40.0, 7.0]])
-    wall = np.array([152.0, 150.0, 145.0])
-    out = np.zeros((1, 8))
-    K.refine_rods(img, labels, rods, np.array([1], np.uint8), wall, 30.0, out)
-    np.testing.assert_allclose(out, R.refine_rods(img, labels, rods, np.array([1], np.uint8), wall, 30.0),
-                               atol=1e-9)
-    assert int(out[0, 7]) == 6  # both ends free
-    assert abs(out[0, 2] - 110.0) < 0.5
-    assert abs(out[0, 0] - 20.3) < 0.4
-
-
-def test_refine_rods_keeps_an_end_where_the_dark_goes_on():
-    """The same end with the dark colour going on 8 px past the tip (a dark object, not a rim): not free."""
-    img, labels, _ = _rim_image((40, 30, 50), beyond_px=8.0)
-    rods = np.array([[21.0, 40.0, 106.0, 40.0, 7.0]])
-    wall = np.array([152.0, 150.0, 145.0])
-    out = np.zeros((1, 8))
-    K.refine_rods(img, labels, rods, np.array([1], np.uint8), wall, 30.0, out)
-    np.testing.assert_allclose(out, R.refine_rods(img, labels, rods, np.array([1], np.uint8), wall, 30.0),
-                               atol=1e-9)
-    assert int(out[0, 7]) & 4 == 0
-    assert out[0, 2] == 106.0
-
-
 # --------------------------------------------------------------------------------------------------------
 # the faster components, ridge and Hough scan (same results as the kernels they replace)
 # --------------------------------------------------------------------------------------------------------
