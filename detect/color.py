@@ -57,6 +57,11 @@ MIN_WIDTH = 3.0
 MEDIAN_SIN = math.sqrt(3.0) / 2.0
 #: Fewest rods with two free ends in a frame for their lengths to place hidden ends (`_length_prior`).
 PRIOR_MIN = 8
+#: Longest dark seam (px of background) that a hidden end's run goes on across with `_length_prior`: between
+#: the rod's last pixels and the object it dives under, and between touching objects.
+BRIDGE = 3
+#: A seam is darker than this share of the wall's mean brightness (`_extend_hidden` with lengths).
+DARK = 0.8
 #: Half-width (px) of the length window of `_length_prior`.
 PRIOR_TOL = 5.0
 #: Longest component decomposed, in longest rods (a longer one is clutter and gives no rods).
@@ -403,7 +408,8 @@ class ColorDetector:
                 both_free = (flags & 6) == 6
                 if both_free.sum() >= PRIOR_MIN:
                     lengths = np.sort(np.linalg.norm(q2 - q1, axis=1)[both_free])
-            q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths)
+            q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths,
+                                    dark=(image, wall) if DARK > 0 else None)
         if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0)):
             d = q2 - q1
             ln = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
@@ -479,7 +485,7 @@ def _mean_sin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: np.ndarray, lab: np.ndarray,
                    width: np.ndarray, limit: np.ndarray, share: float, *,
-                   lengths: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   lengths: np.ndarray | None = None, dark: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Carry ends that stop at an occluder (not refined as free ends) into it.
 
     The tip of a rod that dives under another object lies somewhere under the occluder's crossing of the
@@ -515,6 +521,22 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
         first = np.argmax(occ, axis=1)
         started = occ[np.arange(m), first] & (first <= 1)
         gap = ~occ
+        if lengths is not None and BRIDGE > 0:
+            # with the frame's lengths to choose from, the tip may lie under any of the objects the axis runs
+            # under next: a chain of touching rods, with seams of up to BRIDGE px between the rod's last pixels
+            # and the first object and between the objects (the rod's own pixels between two of them count as
+            # seam); a seam is darker than DARK times the wall (the dark outlines and shadows where real rods
+            # meet), a stretch of bright wall is where a rod ends
+            wall_px = np.zeros_like(occ)
+            if dark is not None:
+                img, wall = dark
+                bright = img[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)].astype(np.float64).mean(axis=-1)
+                wall_px = (lv == 0) & (bright > DARK * float(np.mean(wall)))
+            chain = (lv != 0) & (lv != lab[:, None])
+            gap = ~(_close_runs(chain, BRIDGE) & ~wall_px)
+            lead = np.cumsum(wall_px, axis=1)
+            started = occ[np.arange(m), first] & ((first <= 1) | ((first <= 1 + BRIDGE) &
+                                                                   (lead[np.arange(m), first] == 0)))
         after = np.where(np.arange(len(ts))[None, :] >= first[:, None], gap, False)
         stop = np.where(after.any(axis=1), np.argmax(after, axis=1), len(ts))
         run = np.where(started, stop - first, 0).astype(np.float64)
@@ -572,6 +594,15 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     if share <= 0:
         e1 = e2 = np.zeros(m)
     return q1 - e1[:, None] * u, q2 + e2[:, None] * u
+
+
+def _close_runs(mask: np.ndarray, gap: int) -> np.ndarray:
+    """`mask` (M, T) bool with every run of False of at most `gap` samples between two True set True."""
+    t = mask.shape[1]
+    idx = np.arange(t)
+    prev = np.maximum.accumulate(np.where(mask, idx, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(mask, idx, t)[:, ::-1], axis=1)[:, ::-1]
+    return mask | ((prev >= 0) & (nxt < t) & (nxt - prev - 1 <= gap))
 
 
 def _length_prior(ln: np.ndarray, room: np.ndarray, lengths: np.ndarray) -> np.ndarray:

@@ -221,3 +221,43 @@ def test_fast_components_and_widths_are_the_former_ones(mixture_frames, detector
         ridge_colours += sum(int(np.sum(clean & (shapes[:, 3] == c)) < 2 and np.any(shapes[:, 3] == c))
                              for c in range(1, len(detector.palette) + 1))
     assert ridge_colours >= 2  # the ridge fallback was exercised
+
+
+
+def _seam_scene(seam):
+    """Ten free red rods with 80 px silhouettes, and one (silhouette from x = 20.5 to 93.5 at y = 250) whose end
+    stops 3 px before a blue rod; `seam` is the colour of those 3 px (BGR)."""
+    import cv2
+
+    img = np.full((300, 500, 3), (152, 150, 145), np.uint8)
+    red = (65, 48, 118)
+    for k in range(10):
+        a = np.radians(-60 + 13 * k)
+        c = np.array([60.0 + 45 * k, 90.0 + 60 * (k % 2)])
+        d = 36.5 * np.array([np.cos(a), np.sin(a)])  # a 7 px line with round caps: an 80 px silhouette
+        cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), red, 7, cv2.LINE_AA)
+    img[240:261, 94:97] = seam
+    cv2.line(img, (24, 250), (90, 250), red, 7, cv2.LINE_AA)
+    cv2.rectangle(img, (97, 200), (108, 295), (126, 97, 40), -1)  # the blue rod
+    t = ColorDetector(default_palette())(img)
+    k = int(np.argmin(np.abs(t["y1"] - 250) + np.abs(t["y2"] - 250)))
+    return sorted([float(t["x1"][k]), float(t["x2"][k])])
+
+
+def test_hidden_end_across_a_dark_seam_takes_the_frames_rod_length():
+    """Without aspect ratios a hidden end takes the length of the frame's rods with two free ends. Across a
+    3 px dark seam (grey 90, read as background: the dark outline or shadow where two real rods meet) the end
+    dives under the blue rod, the rod to 80 px (within 2 px: the window of `_length_prior` and its ties); it
+    stayed at the seam, 6 px short, while an object had to start within 1.5 px of the end."""
+    xs = _seam_scene((90, 90, 90))
+    assert abs(xs[0] - 20.5) < 1.0
+    assert abs(xs[1] - 100.5) < 2.0
+    assert xs[1] > 97.0  # under the blue rod
+
+
+def test_hidden_end_stops_at_a_gap_of_bright_wall():
+    """The same rod with the 3 px between it and the blue rod bright wall: it ends in the gap (its last pixel,
+    94.5; the blue rod within reach keeps the end from being refined), not under the blue rod."""
+    xs = _seam_scene((145, 150, 152))
+    assert abs(xs[0] - 20.5) < 1.0
+    assert 93.0 < xs[1] < 96.0

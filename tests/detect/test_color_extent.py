@@ -6,7 +6,7 @@ import math
 import cv2
 import numpy as np
 
-from detect.color import EXTENT, PRIOR_TOL, ColorDetector, _length_prior
+from detect.color import EXTENT, PRIOR_TOL, ColorDetector, _close_runs, _length_prior
 from tracker.config import default_palette
 
 WALL = (152, 150, 145)  # BGR
@@ -63,3 +63,12 @@ def test_length_prior_takes_the_length_of_the_frames_rods():
     assert ext[2] <= PRIOR_TOL
     assert ext[3] == 4.0
     assert np.all((ext >= 0) & (ext <= room))
+
+
+def test_close_runs_bridges_short_gaps_only():
+    m = np.array([[1, 0, 0, 1, 0, 0, 0, 0, 1, 1, 0, 1],
+                  [0, 0, 1, 0, 0, 0, 1, 0, 1, 0, 0, 0]], bool)
+    want = np.array([[1, 1, 1, 1, 0, 0, 0, 0, 1, 1, 1, 1],
+                     [0, 0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0]], bool)
+    np.testing.assert_array_equal(_close_runs(m, 3), want)
+    np.testing.assert_array_equal(_close_runs(m, 0), m)
