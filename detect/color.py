@@ -527,13 +527,21 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
             # and the first object and between the objects (the rod's own pixels between two of them count as
             # seam); a seam is darker than DARK times the wall (the dark outlines and shadows where real rods
             # meet), a stretch of bright wall is where a rod ends
+            chain = (lv != 0) & (lv != lab[:, None])
+            closed = _close_runs(chain, BRIDGE)
             wall_px = np.zeros_like(occ)
             if dark is not None:
+                # the brightness of the background pixels a run would go on across: the seams between the
+                # objects and before the first one (of the ends that may move: free ones stay)
                 img, wall = dark
-                bright = img[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)].astype(np.float64).mean(axis=-1)
-                wall_px = (lv == 0) & (bright > DARK * float(np.mean(wall)))
-            chain = (lv != 0) & (lv != lab[:, None])
-            gap = ~(_close_runs(chain, BRIDGE) & ~wall_px)
+                col = np.arange(len(ts))[None, :]
+                cand = (lv == 0) & (closed | ((col < first[:, None]) & (first[:, None] <= 1 + BRIDGE))) & \
+                    ((refined & bit) == 0)[:, None]
+                r, q = np.nonzero(cand)
+                flat = np.clip(yi[r, q], 0, h - 1) * w + np.clip(xi[r, q], 0, w - 1)
+                bright = img.reshape(-1, 3)[flat].sum(axis=1, dtype=np.int32)
+                wall_px[r, q] = bright > 3.0 * DARK * float(np.mean(wall))
+            gap = ~(closed & ~wall_px)
             lead = np.cumsum(wall_px, axis=1)
             started = occ[np.arange(m), first] & ((first <= 1) | ((first <= 1 + BRIDGE) &
                                                                    (lead[np.arange(m), first] == 0)))
