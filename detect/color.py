@@ -497,7 +497,10 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     Where more of the rod's own class follows the occluder on the axis (a piece beyond it too short to be
     fitted and joined), the end goes to that piece's end instead, within `limit`. With `lengths` (sorted,
     px: the frame's rods with two free ends, used when the aspect ratios are unknown) the extension is the
-    one that gives the rod the commonest of those lengths within its reach (`_length_prior`) instead.
+    one that gives the rod the commonest of those lengths within its reach (`_length_prior`) instead; then
+    the run also starts after, and goes on across, up to BRIDGE px of background that is darker than DARK
+    times the mean of the wall colour (`dark` = (image (H, W, 3) uint8, wall (3,)); without it any
+    background counts as seam): the dark outlines and shadows between real rods.
     """
     m = len(q1)
     d = q2 - q1
