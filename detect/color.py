@@ -57,6 +57,11 @@ MIN_WIDTH = 3.0
 MEDIAN_SIN = math.sqrt(3.0) / 2.0
 #: Fewest rods with two free ends in a frame for their lengths to place hidden ends (`_length_prior`).
 PRIOR_MIN = 8
+#: Longest dark seam (px of background) that a hidden end's run goes on across with `_length_prior`: between
+#: the rod's last pixels and the object it dives under, and between touching objects.
+BRIDGE = 3
+#: A seam is darker than this share of the wall's mean brightness (`_extend_hidden` with lengths).
+DARK = 0.8
 #: Half-width (px) of the length window of `_length_prior`.
 PRIOR_TOL = 5.0
 #: Longest component decomposed, in longest rods (a longer one is clutter and gives no rods).
@@ -403,7 +408,8 @@ class ColorDetector:
                 both_free = (flags & 6) == 6
                 if both_free.sum() >= PRIOR_MIN:
                     lengths = np.sort(np.linalg.norm(q2 - q1, axis=1)[both_free])
-            q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths)
+            q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths,
+                                    dark=(image, wall) if DARK > 0 else None)
         if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0)):
             d = q2 - q1
             ln = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
@@ -479,7 +485,7 @@ def _mean_sin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: np.ndarray, lab: np.ndarray,
                    width: np.ndarray, limit: np.ndarray, share: float, *,
-                   lengths: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   lengths: np.ndarray | None = None, dark: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Carry ends that stop at an occluder (not refined as free ends) into it.
 
     The tip of a rod that dives under another object lies somewhere under the occluder's crossing of the
@@ -491,7 +497,10 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     Where more of the rod's own class follows the occluder on the axis (a piece beyond it too short to be
     fitted and joined), the end goes to that piece's end instead, within `limit`. With `lengths` (sorted,
     px: the frame's rods with two free ends, used when the aspect ratios are unknown) the extension is the
-    one that gives the rod the commonest of those lengths within its reach (`_length_prior`) instead.
+    one that gives the rod the commonest of those lengths within its reach (`_length_prior`) instead; then
+    the run also starts after, and goes on across, up to BRIDGE px of background that is darker than DARK
+    times the mean of the wall colour (`dark` = (image (H, W, 3) uint8, wall (3,)); without it any
+    background counts as seam): the dark outlines and shadows between real rods.
     """
     m = len(q1)
     d = q2 - q1
@@ -515,6 +524,30 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
         first = np.argmax(occ, axis=1)
         started = occ[np.arange(m), first] & (first <= 1)
         gap = ~occ
+        if lengths is not None and BRIDGE > 0:
+            # with the frame's lengths to choose from, the tip may lie under any of the objects the axis runs
+            # under next: a chain of touching rods, with seams of up to BRIDGE px between the rod's last pixels
+            # and the first object and between the objects (the rod's own pixels between two of them count as
+            # seam); a seam is darker than DARK times the wall (the dark outlines and shadows where real rods
+            # meet), a stretch of bright wall is where a rod ends
+            chain = (lv != 0) & (lv != lab[:, None])
+            closed = _close_runs(chain, BRIDGE)
+            wall_px = np.zeros_like(occ)
+            if dark is not None:
+                # the brightness of the background pixels a run would go on across: the seams between the
+                # objects and before the first one (of the ends that may move: free ones stay)
+                img, wall = dark
+                col = np.arange(len(ts))[None, :]
+                cand = (lv == 0) & (closed | ((col < first[:, None]) & (first[:, None] <= 1 + BRIDGE))) & \
+                    ((refined & bit) == 0)[:, None]
+                r, q = np.nonzero(cand)
+                flat = np.clip(yi[r, q], 0, h - 1) * w + np.clip(xi[r, q], 0, w - 1)
+                bright = img.reshape(-1, 3)[flat].sum(axis=1, dtype=np.int32)
+                wall_px[r, q] = bright > 3.0 * DARK * float(np.mean(wall))
+            gap = ~(closed & ~wall_px)
+            lead = np.cumsum(wall_px, axis=1)
+            started = occ[np.arange(m), first] & ((first <= 1) | ((first <= 1 + BRIDGE) &
+                                                                   (lead[np.arange(m), first] == 0)))
         after = np.where(np.arange(len(ts))[None, :] >= first[:, None], gap, False)
         stop = np.where(after.any(axis=1), np.argmax(after, axis=1), len(ts))
         run = np.where(started, stop - first, 0).astype(np.float64)
@@ -572,6 +605,15 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     if share <= 0:
         e1 = e2 = np.zeros(m)
     return q1 - e1[:, None] * u, q2 + e2[:, None] * u
+
+
+def _close_runs(mask: np.ndarray, gap: int) -> np.ndarray:
+    """`mask` (M, T) bool with every run of False of at most `gap` samples between two True set True."""
+    t = mask.shape[1]
+    idx = np.arange(t)
+    prev = np.maximum.accumulate(np.where(mask, idx, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(mask, idx, t)[:, ::-1], axis=1)[:, ::-1]
+    return mask | ((prev >= 0) & (nxt < t) & (nxt - prev - 1 <= gap))
 
 
 def _length_prior(ln: np.ndarray, room: np.ndarray, lengths: np.ndarray) -> np.ndarray:
