@@ -54,6 +54,8 @@ def band_cholesky(ub, bw):
     pivot is not positive (the matrix is not positive definite).
     """
     n = ub.shape[0]
+    if bw == 8:
+        return _band_cholesky8(ub)
     for j in range(n):
         piv = ub[j, 0]
         if not piv > 0.0:
@@ -69,6 +71,85 @@ def band_cholesky(ub, bw):
             row = j + d
             for e in range(0, dmax - d + 1):
                 ub[row, e] -= f * ub[j, d + e]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _band_cholesky8(ub):
+    """`band_cholesky` for half-bandwidth 8 (k = 3, order 2: the interior point's Newton matrix), the update
+    of the 8 rows below each pivot written out: the same operations in the same order (bit-identical factor),
+    about twice as fast.
+    """
+    n = ub.shape[0]
+    for j in range(n):
+        piv = ub[j, 0]
+        if not piv > 0.0:
+            return False
+        r = math.sqrt(piv)
+        ub[j, 0] = r
+        inv = 1.0 / r
+        if j + 8 < n:
+            u1 = ub[j, 1] * inv
+            ub[j + 1, 0] -= u1 * u1                 # the next pivot first: it is on the critical path
+            u2 = ub[j, 2] * inv
+            u3 = ub[j, 3] * inv
+            u4 = ub[j, 4] * inv
+            u5 = ub[j, 5] * inv
+            u6 = ub[j, 6] * inv
+            u7 = ub[j, 7] * inv
+            u8 = ub[j, 8] * inv
+            ub[j, 1] = u1
+            ub[j, 2] = u2
+            ub[j, 3] = u3
+            ub[j, 4] = u4
+            ub[j, 5] = u5
+            ub[j, 6] = u6
+            ub[j, 7] = u7
+            ub[j, 8] = u8
+            ub[j + 1, 1] -= u1 * u2
+            ub[j + 1, 2] -= u1 * u3
+            ub[j + 1, 3] -= u1 * u4
+            ub[j + 1, 4] -= u1 * u5
+            ub[j + 1, 5] -= u1 * u6
+            ub[j + 1, 6] -= u1 * u7
+            ub[j + 1, 7] -= u1 * u8
+            ub[j + 2, 0] -= u2 * u2
+            ub[j + 2, 1] -= u2 * u3
+            ub[j + 2, 2] -= u2 * u4
+            ub[j + 2, 3] -= u2 * u5
+            ub[j + 2, 4] -= u2 * u6
+            ub[j + 2, 5] -= u2 * u7
+            ub[j + 2, 6] -= u2 * u8
+            ub[j + 3, 0] -= u3 * u3
+            ub[j + 3, 1] -= u3 * u4
+            ub[j + 3, 2] -= u3 * u5
+            ub[j + 3, 3] -= u3 * u6
+            ub[j + 3, 4] -= u3 * u7
+            ub[j + 3, 5] -= u3 * u8
+            ub[j + 4, 0] -= u4 * u4
+            ub[j + 4, 1] -= u4 * u5
+            ub[j + 4, 2] -= u4 * u6
+            ub[j + 4, 3] -= u4 * u7
+            ub[j + 4, 4] -= u4 * u8
+            ub[j + 5, 0] -= u5 * u5
+            ub[j + 5, 1] -= u5 * u6
+            ub[j + 5, 2] -= u5 * u7
+            ub[j + 5, 3] -= u5 * u8
+            ub[j + 6, 0] -= u6 * u6
+            ub[j + 6, 1] -= u6 * u7
+            ub[j + 6, 2] -= u6 * u8
+            ub[j + 7, 0] -= u7 * u7
+            ub[j + 7, 1] -= u7 * u8
+            ub[j + 8, 0] -= u8 * u8
+        else:
+            dmax = n - 1 - j
+            for d in range(1, dmax + 1):
+                ub[j, d] *= inv
+            for d in range(1, dmax + 1):
+                f = ub[j, d]
+                row = j + d
+                for e in range(0, dmax - d + 1):
+                    ub[row, e] -= f * ub[j, d + e]
     return True
 
 
@@ -94,6 +175,9 @@ def band_solve_inv(ub, bw, inv, b):
     the substitutions' critical path (about 25 % faster).
     """
     n = ub.shape[0]
+    if bw == 8 and n > 8:
+        _band_solve_inv8(ub, inv, b)
+        return
     for j in range(n):
         f = b[j] * inv[j]
         b[j] = f
@@ -104,6 +188,82 @@ def band_solve_inv(ub, bw, inv, b):
         for d in range(1, min(bw, n - 1 - j) + 1):
             s -= ub[j, d] * b[j + d]
         b[j] = s * inv[j]
+
+
+@njit(cache=True, error_model="numpy")
+def _band_solve_inv8(ub, inv, b):
+    """`band_solve_inv` for half-bandwidth 8 and n > 8: the 8 entries of b next to the substitution's row
+    held in locals (no store-to-load round trip on the critical path); the same operations in the same order
+    (bit-identical), about a third faster.
+    """
+    n = ub.shape[0]
+    j0 = n - 8
+    c0 = b[0]
+    c1 = b[1]
+    c2 = b[2]
+    c3 = b[3]
+    c4 = b[4]
+    c5 = b[5]
+    c6 = b[6]
+    c7 = b[7]
+    for j in range(j0):
+        c8 = b[j + 8]
+        f = c0 * inv[j]
+        b[j] = f
+        c0 = c1 - ub[j, 1] * f
+        c1 = c2 - ub[j, 2] * f
+        c2 = c3 - ub[j, 3] * f
+        c3 = c4 - ub[j, 4] * f
+        c4 = c5 - ub[j, 5] * f
+        c5 = c6 - ub[j, 6] * f
+        c6 = c7 - ub[j, 7] * f
+        c7 = c8 - ub[j, 8] * f
+    b[j0] = c0
+    b[j0 + 1] = c1
+    b[j0 + 2] = c2
+    b[j0 + 3] = c3
+    b[j0 + 4] = c4
+    b[j0 + 5] = c5
+    b[j0 + 6] = c6
+    b[j0 + 7] = c7
+    for j in range(j0, n):
+        f = b[j] * inv[j]
+        b[j] = f
+        for d in range(1, n - j):
+            b[j + d] -= ub[j, d] * f
+    for j in range(n - 1, j0 - 1, -1):
+        s = b[j]
+        for d in range(1, n - j):
+            s -= ub[j, d] * b[j + d]
+        b[j] = s * inv[j]
+    x1 = b[j0]
+    x2 = b[j0 + 1]
+    x3 = b[j0 + 2]
+    x4 = b[j0 + 3]
+    x5 = b[j0 + 4]
+    x6 = b[j0 + 5]
+    x7 = b[j0 + 6]
+    x8 = b[j0 + 7]
+    for j in range(j0 - 1, -1, -1):
+        s = b[j]
+        s -= ub[j, 1] * x1
+        s -= ub[j, 2] * x2
+        s -= ub[j, 3] * x3
+        s -= ub[j, 4] * x4
+        s -= ub[j, 5] * x5
+        s -= ub[j, 6] * x6
+        s -= ub[j, 7] * x7
+        s -= ub[j, 8] * x8
+        s = s * inv[j]
+        b[j] = s
+        x8 = x7
+        x7 = x6
+        x6 = x5
+        x5 = x4
+        x4 = x3
+        x3 = x2
+        x2 = x1
+        x1 = s
 
 
 @njit(cache=True, error_model="numpy")
@@ -258,6 +418,404 @@ def _h_solve(h0, h1, order_h, bb, theta, ub):
 
 
 @njit(cache=True, error_model="numpy")
+def _nt_scaling(s0, s1, z0, z1, beta, wb, vv, lam, h00, h01):
+    """Nesterov–Todd scaling of each cone (any k): β, w̄, v, λ = W z and the eliminated scalar's h00, h01."""
+    p, k = s1.shape
+    for j in range(p):
+        sn = _jnorm(s0[j], s1[j])
+        zn = _jnorm(z0[j], z1[j])
+        beta[j] = math.sqrt(sn / zn)
+        dot = s0[j] * z0[j]
+        for a in range(k):
+            dot += s1[j, a] * z1[j, a]
+        gam = math.sqrt(max((1.0 + dot / (sn * zn)) / 2.0, 1e-300))
+        wb[j, 0] = (s0[j] / sn + z0[j] / zn) / (2.0 * gam)
+        for a in range(k):
+            wb[j, a + 1] = (s1[j, a] / sn - z1[j, a] / zn) / (2.0 * gam)
+        den = math.sqrt(2.0 * (wb[j, 0] + 1.0))
+        vv[j, 0] = (wb[j, 0] + 1.0) / den
+        for a in range(k):
+            vv[j, a + 1] = wb[j, a + 1] / den
+        vz = vv[j, 0] * z0[j]
+        for a in range(k):
+            vz += vv[j, a + 1] * z1[j, a]
+        lam[j, 0] = beta[j] * (2.0 * vv[j, 0] * vz - z0[j])
+        for a in range(k):
+            lam[j, a + 1] = beta[j] * (2.0 * vv[j, a + 1] * vz + z1[j, a])
+        ib2 = 1.0 / (beta[j] * beta[j])
+        h00[j] = ib2 * (2.0 * wb[j, 0] * wb[j, 0] - 1.0)
+        for a in range(k):
+            h01[j, a] = -ib2 * 2.0 * wb[j, 0] * wb[j, a + 1]
+
+
+@njit(cache=True, error_model="numpy")
+def _assemble(ab, cc, beta, wb, sm):
+    """Add Σ_q C_qᵀ S_q C_q to the band `ab` (any k, w; `sm` a k × k work array)."""
+    p, w = cc.shape
+    k = sm.shape[0]
+    for j in range(p):
+        ib2 = 1.0 / (beta[j] * beta[j])
+        cj = 2.0 / (2.0 * wb[j, 0] * wb[j, 0] - 1.0)
+        for a in range(k):
+            for b in range(k):
+                sm[a, b] = ib2 * ((1.0 if a == b else 0.0) - cj * wb[j, a + 1] * wb[j, b + 1])
+        for i1 in range(w):
+            r0 = (j + i1) * k
+            for i2 in range(i1, w):
+                f = cc[j, i1] * cc[j, i2]
+                off = (i2 - i1) * k
+                if i1 == i2:
+                    for a in range(k):
+                        for b in range(a, k):
+                            ab[r0 + a, b - a] += f * sm[a, b]
+                else:
+                    for a in range(k):
+                        for b in range(k):
+                            ab[r0 + a, off + b - a] += f * sm[a, b]
+
+
+@njit(cache=True, error_model="numpy")
+def _corrector(vv, dsa, dza, beta, lam, g, rs, sigma, mu):
+    """The corrector's right-hand side rs = λ ⦸ (−λ∘λ − (W⁻¹ds_a)∘(W dz_a) + σ μ e) (any k)."""
+    p, kk = vv.shape
+    k = kk - 1
+    for j in range(p):
+        jvd = vv[j, 0] * dsa[j, 0]
+        vd = vv[j, 0] * dza[j, 0]
+        for a in range(k):
+            jvd -= vv[j, a + 1] * dsa[j, a + 1]
+            vd += vv[j, a + 1] * dza[j, a + 1]
+        ib = 1.0 / beta[j]
+        as0 = ib * (2.0 * vv[j, 0] * jvd - dsa[j, 0])
+        az0 = beta[j] * (2.0 * vv[j, 0] * vd - dza[j, 0])
+        ll = lam[j, 0] * lam[j, 0]
+        sz = as0 * az0
+        for a in range(k):
+            asa = ib * (-2.0 * vv[j, a + 1] * jvd + dsa[j, a + 1])
+            aza = beta[j] * (2.0 * vv[j, a + 1] * vd + dza[j, a + 1])
+            ll += lam[j, a + 1] * lam[j, a + 1]
+            sz += asa * aza
+            g[j, a + 1] = -2.0 * lam[j, 0] * lam[j, a + 1] - (as0 * aza + az0 * asa)
+        b0 = -ll - sz + sigma * mu
+        l0 = lam[j, 0]
+        nl = 0.0
+        lb1 = 0.0
+        for a in range(k):
+            nl += lam[j, a + 1] * lam[j, a + 1]
+            lb1 += lam[j, a + 1] * g[j, a + 1]
+        nl = math.sqrt(nl)
+        x0 = (l0 * b0 - lb1) / ((l0 - nl) * (l0 + nl))
+        rs[j, 0] = x0
+        for a in range(k):
+            rs[j, a + 1] = (g[j, a + 1] - x0 * lam[j, a + 1]) / l0
+
+
+@njit(cache=True, error_model="numpy")
+def _cone_step3(u0, u10, u11, u12, c, d0, d1, d2, d3):
+    """`_max_step` for one cone of a k = 3 problem (inf when the ray stays inside); c = (u0 − ‖u1‖)(u0 + ‖u1‖)
+    as `_max_step` computes it (`_nt_scaling3` keeps it for both step lengths of an iteration).
+    """
+    nd = 0.0 + d1 * d1 + d2 * d2 + d3 * d3
+    ud = 0.0 + u10 * d1 + u11 * d2 + u12 * d3
+    a2 = d0 * d0 - nd
+    b = u0 * d0 - ud
+    if a2 < 0.0:
+        sq = math.sqrt(max(b * b - a2 * c, 0.0))
+        return c / (sq - b) if b < 0.0 else (b + sq) / (-a2)
+    if b >= 0.0:
+        return np.inf
+    disc = b * b - a2 * c
+    if disc < 0.0:
+        return np.inf
+    return c / (math.sqrt(disc) - b)
+
+
+@njit(cache=True, error_model="numpy")
+def _max_step3(s0, s1, cs, ds, z0, z1, cz, dz):
+    """min(`_max_step`(s0, s1, ds), `_max_step`(z0, z1, dz)) for k = 3 in one pass (the same value), with the
+    cones' c = s0² − ‖s1‖² (cs, cz) of `_nt_scaling3`.
+    """
+    p = s0.shape[0]
+    best_s = np.inf
+    best_z = np.inf
+    for j in range(p):
+        st = _cone_step3(s0[j], s1[j, 0], s1[j, 1], s1[j, 2], cs[j], ds[j, 0], ds[j, 1], ds[j, 2], ds[j, 3])
+        if st < best_s:
+            best_s = st
+        st = _cone_step3(z0[j], z1[j, 0], z1[j, 1], z1[j, 2], cz[j], dz[j, 0], dz[j, 1], dz[j, 2], dz[j, 3])
+        if st < best_z:
+            best_z = st
+    return min(best_s, best_z)
+
+
+@njit(cache=True, error_model="numpy")
+def _nt_scaling3(s0, s1, z0, z1, beta, wb, vv, lam, h00, h01, ib2s, cs, cz):
+    """The Nesterov–Todd scaling of `pdip_general` for k = 3, written out (the same operations); also keeps
+    1/β² (ib2s) and the cones' (u0 − ‖u1‖)(u0 + ‖u1‖) of s and z (cs, cz) for the step lengths.
+    """
+    p = s0.shape[0]
+    for j in range(p):
+        s0j = s0[j]
+        s10 = s1[j, 0]
+        s11 = s1[j, 1]
+        s12 = s1[j, 2]
+        z0j = z0[j]
+        z10 = z1[j, 0]
+        z11 = z1[j, 1]
+        z12 = z1[j, 2]
+        nu = math.sqrt(0.0 + s10 * s10 + s11 * s11 + s12 * s12)
+        c = (s0j - nu) * (s0j + nu)
+        cs[j] = c
+        sn = math.sqrt(max(c, 1e-300))
+        nu = math.sqrt(0.0 + z10 * z10 + z11 * z11 + z12 * z12)
+        c = (z0j - nu) * (z0j + nu)
+        cz[j] = c
+        zn = math.sqrt(max(c, 1e-300))
+        bj = math.sqrt(sn / zn)
+        beta[j] = bj
+        dot = s0j * z0j + s10 * z10 + s11 * z11 + s12 * z12
+        gam = math.sqrt(max((1.0 + dot / (sn * zn)) / 2.0, 1e-300))
+        w0 = (s0j / sn + z0j / zn) / (2.0 * gam)
+        w1 = (s10 / sn - z10 / zn) / (2.0 * gam)
+        w2 = (s11 / sn - z11 / zn) / (2.0 * gam)
+        w3 = (s12 / sn - z12 / zn) / (2.0 * gam)
+        wb[j, 0] = w0
+        wb[j, 1] = w1
+        wb[j, 2] = w2
+        wb[j, 3] = w3
+        den = math.sqrt(2.0 * (w0 + 1.0))
+        v0 = (w0 + 1.0) / den
+        v1 = w1 / den
+        v2 = w2 / den
+        v3 = w3 / den
+        vv[j, 0] = v0
+        vv[j, 1] = v1
+        vv[j, 2] = v2
+        vv[j, 3] = v3
+        vz = v0 * z0j + v1 * z10 + v2 * z11 + v3 * z12
+        lam[j, 0] = bj * (2.0 * v0 * vz - z0j)
+        lam[j, 1] = bj * (2.0 * v1 * vz + z10)
+        lam[j, 2] = bj * (2.0 * v2 * vz + z11)
+        lam[j, 3] = bj * (2.0 * v3 * vz + z12)
+        ib2 = 1.0 / (bj * bj)
+        ib2s[j] = ib2
+        h00[j] = ib2 * (2.0 * w0 * w0 - 1.0)
+        h01[j, 0] = -ib2 * 2.0 * w0 * w1
+        h01[j, 1] = -ib2 * 2.0 * w0 * w2
+        h01[j, 2] = -ib2 * 2.0 * w0 * w3
+
+
+@njit(cache=True, error_model="numpy")
+def _assemble3(ab, cc, wb, ib2s):
+    """Add Σ_q C_qᵀ S_q C_q to the band `ab` for k = 3, order 2 (w = 3), written out: each entry receives the
+    same terms in the same order (q ascending) as the loops of `pdip_general`.
+    """
+    p = cc.shape[0]
+    for j in range(p):
+        ib2 = ib2s[j]
+        w0 = wb[j, 0]
+        w1 = wb[j, 1]
+        w2 = wb[j, 2]
+        w3 = wb[j, 3]
+        cj = 2.0 / (2.0 * w0 * w0 - 1.0)
+        m00 = ib2 * (1.0 - cj * w1 * w1)
+        m01 = ib2 * (0.0 - cj * w1 * w2)
+        m02 = ib2 * (0.0 - cj * w1 * w3)
+        m10 = ib2 * (0.0 - cj * w2 * w1)
+        m11 = ib2 * (1.0 - cj * w2 * w2)
+        m12 = ib2 * (0.0 - cj * w2 * w3)
+        m20 = ib2 * (0.0 - cj * w3 * w1)
+        m21 = ib2 * (0.0 - cj * w3 * w2)
+        m22 = ib2 * (1.0 - cj * w3 * w3)
+        c0 = cc[j, 0]
+        c1 = cc[j, 1]
+        c2 = cc[j, 2]
+        f = c0 * c0
+        r = 3 * j
+        ab[r, 0] += f * m00
+        ab[r, 1] += f * m01
+        ab[r, 2] += f * m02
+        ab[r + 1, 0] += f * m11
+        ab[r + 1, 1] += f * m12
+        ab[r + 2, 0] += f * m22
+        f = c0 * c1
+        r = 3 * j
+        ab[r, 3] += f * m00
+        ab[r, 4] += f * m01
+        ab[r, 5] += f * m02
+        ab[r + 1, 2] += f * m10
+        ab[r + 1, 3] += f * m11
+        ab[r + 1, 4] += f * m12
+        ab[r + 2, 1] += f * m20
+        ab[r + 2, 2] += f * m21
+        ab[r + 2, 3] += f * m22
+        f = c0 * c2
+        r = 3 * j
+        ab[r, 6] += f * m00
+        ab[r, 7] += f * m01
+        ab[r, 8] += f * m02
+        ab[r + 1, 5] += f * m10
+        ab[r + 1, 6] += f * m11
+        ab[r + 1, 7] += f * m12
+        ab[r + 2, 4] += f * m20
+        ab[r + 2, 5] += f * m21
+        ab[r + 2, 6] += f * m22
+        f = c1 * c1
+        r = 3 * j + 3
+        ab[r, 0] += f * m00
+        ab[r, 1] += f * m01
+        ab[r, 2] += f * m02
+        ab[r + 1, 0] += f * m11
+        ab[r + 1, 1] += f * m12
+        ab[r + 2, 0] += f * m22
+        f = c1 * c2
+        r = 3 * j + 3
+        ab[r, 3] += f * m00
+        ab[r, 4] += f * m01
+        ab[r, 5] += f * m02
+        ab[r + 1, 2] += f * m10
+        ab[r + 1, 3] += f * m11
+        ab[r + 1, 4] += f * m12
+        ab[r + 2, 1] += f * m20
+        ab[r + 2, 2] += f * m21
+        ab[r + 2, 3] += f * m22
+        f = c2 * c2
+        r = 3 * j + 6
+        ab[r, 0] += f * m00
+        ab[r, 1] += f * m01
+        ab[r, 2] += f * m02
+        ab[r + 1, 0] += f * m11
+        ab[r + 1, 1] += f * m12
+        ab[r + 2, 0] += f * m22
+
+
+@njit(cache=True, error_model="numpy")
+def _corrector3(vv, dsa, dza, beta, lam, g, rs, sigma, mu):
+    """The corrector's right-hand side rs of `pdip_general` for k = 3, written out (the same operations)."""
+    p = beta.shape[0]
+    for j in range(p):
+        bj = beta[j]
+        v0 = vv[j, 0]
+        v1 = vv[j, 1]
+        v2 = vv[j, 2]
+        v3 = vv[j, 3]
+        ds0 = dsa[j, 0]
+        ds1 = dsa[j, 1]
+        ds2 = dsa[j, 2]
+        ds3 = dsa[j, 3]
+        dz0 = dza[j, 0]
+        dz1 = dza[j, 1]
+        dz2 = dza[j, 2]
+        dz3 = dza[j, 3]
+        l0 = lam[j, 0]
+        l1 = lam[j, 1]
+        l2 = lam[j, 2]
+        l3 = lam[j, 3]
+        jvd = v0 * ds0 - v1 * ds1 - v2 * ds2 - v3 * ds3
+        vd = v0 * dz0 + v1 * dz1 + v2 * dz2 + v3 * dz3
+        ib = 1.0 / bj
+        as0 = ib * (2.0 * v0 * jvd - ds0)
+        az0 = bj * (2.0 * v0 * vd - dz0)
+        as1 = ib * (-2.0 * v1 * jvd + ds1)
+        az1 = bj * (2.0 * v1 * vd + dz1)
+        as2 = ib * (-2.0 * v2 * jvd + ds2)
+        az2 = bj * (2.0 * v2 * vd + dz2)
+        as3 = ib * (-2.0 * v3 * jvd + ds3)
+        az3 = bj * (2.0 * v3 * vd + dz3)
+        ll = l0 * l0 + l1 * l1 + l2 * l2 + l3 * l3
+        sz = as0 * az0 + as1 * az1 + as2 * az2 + as3 * az3
+        g1 = -2.0 * l0 * l1 - (as0 * az1 + az0 * as1)
+        g2 = -2.0 * l0 * l2 - (as0 * az2 + az0 * as2)
+        g3 = -2.0 * l0 * l3 - (as0 * az3 + az0 * as3)
+        g[j, 1] = g1
+        g[j, 2] = g2
+        g[j, 3] = g3
+        b0 = -ll - sz + sigma * mu
+        nl = math.sqrt(0.0 + l1 * l1 + l2 * l2 + l3 * l3)
+        lb1 = 0.0 + l1 * g1 + l2 * g2 + l3 * g3
+        x0 = (l0 * b0 - lb1) / ((l0 - nl) * (l0 + nl))
+        rs[j, 0] = x0
+        rs[j, 1] = (g1 - x0 * l1) / l0
+        rs[j, 2] = (g2 - x0 * l2) / l0
+        rs[j, 3] = (g3 - x0 * l3) / l0
+
+
+@njit(cache=True, error_model="numpy")
+def _kkt_solve3(cc, lb, bw, dinv, beta, vv, wb, h00, h01, ib2s, rx, rt, rp, rs, g, tmpn, tmpp, rhs, dx, dt, ds, dz):
+    """`_kkt_solve` for k = 3, written out (the same operations in the same order)."""
+    nn = rx.shape[0]
+    p = rt.shape[0]
+    for j in range(p):
+        bj = beta[j]
+        v0 = vv[j, 0]
+        v1 = vv[j, 1]
+        v2 = vv[j, 2]
+        v3 = vv[j, 3]
+        r0 = rs[j, 0]
+        r1 = rs[j, 1]
+        r2 = rs[j, 2]
+        r3 = rs[j, 3]
+        vr = 0.0 + v0 * r0 + v1 * r1 + v2 * r2 + v3 * r3
+        g0 = rp[j, 0] + bj * (2.0 * v0 * vr - r0)
+        g1 = rp[j, 1] + bj * (2.0 * v1 * vr + r1)
+        g2 = rp[j, 2] + bj * (2.0 * v2 * vr + r2)
+        g3 = rp[j, 3] + bj * (2.0 * v3 * vr + r3)
+        g[j, 0] = g0
+        g[j, 1] = g1
+        g[j, 2] = g2
+        g[j, 3] = g3
+        w0 = wb[j, 0]
+        w1 = wb[j, 1]
+        w2 = wb[j, 2]
+        w3 = wb[j, 3]
+        wg = w0 * g0 - w1 * g1 - w2 * g2 - w3 * g3
+        ib2 = ib2s[j]
+        q0 = ib2 * (2.0 * w0 * wg - g0)
+        bt = -rt[j] + q0
+        dt[j] = bt
+        hj = h00[j]
+        tmpp[j, 0] = ib2 * (-2.0 * w1 * wg + g1) - h01[j, 0] * bt / hj
+        tmpp[j, 1] = ib2 * (-2.0 * w2 * wg + g2) - h01[j, 1] * bt / hj
+        tmpp[j, 2] = ib2 * (-2.0 * w3 * wg + g3) - h01[j, 2] * bt / hj
+    _ctmul(cc, tmpp, tmpn)
+    for i in range(nn):
+        rhs[3 * i] = -rx[i, 0] + tmpn[i, 0]
+        rhs[3 * i + 1] = -rx[i, 1] + tmpn[i, 1]
+        rhs[3 * i + 2] = -rx[i, 2] + tmpn[i, 2]
+    band_solve_inv(lb, bw, dinv, rhs)
+    for i in range(nn):
+        dx[i, 0] = rhs[3 * i]
+        dx[i, 1] = rhs[3 * i + 1]
+        dx[i, 2] = rhs[3 * i + 2]
+    _cmul(cc, dx, tmpp)
+    for j in range(p):
+        t0 = tmpp[j, 0]
+        t1 = tmpp[j, 1]
+        t2 = tmpp[j, 2]
+        hd = 0.0 + h01[j, 0] * t0 + h01[j, 1] * t1 + h01[j, 2] * t2
+        dtj = (dt[j] - hd) / h00[j]
+        dt[j] = dtj
+        ds[j, 0] = dtj - rp[j, 0]
+        ds[j, 1] = t0 - rp[j, 1]
+        ds[j, 2] = t1 - rp[j, 2]
+        ds[j, 3] = t2 - rp[j, 3]
+        e0 = g[j, 0] - dtj
+        e1 = g[j, 1] - t0
+        e2 = g[j, 2] - t1
+        e3 = g[j, 3] - t2
+        w0 = wb[j, 0]
+        w1 = wb[j, 1]
+        w2 = wb[j, 2]
+        w3 = wb[j, 3]
+        we = w0 * e0 - w1 * e1 - w2 * e2 - w3 * e3
+        ib2 = ib2s[j]
+        dz[j, 0] = ib2 * (2.0 * w0 * we - e0)
+        dz[j, 1] = ib2 * (-2.0 * w1 * we + e1)
+        dz[j, 2] = ib2 * (-2.0 * w2 * we + e2)
+        dz[j, 3] = ib2 * (-2.0 * w3 * we + e3)
+
+
+@njit(cache=True, error_model="numpy")
 def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
     """``min ½ θᵀ(H ⊗ I)θ − Bᵀθ + c0 + Σ_q lw_q ‖C_q θ‖`` by a primal–dual interior-point method.
 
@@ -340,6 +898,9 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
     rhs = np.empty(N)
     dinv = np.empty(N)
     sm = np.empty((k, k))
+    ib2s = np.empty(p)
+    cs = np.empty(p)
+    cz = np.empty(p)
 
     it = 0
     status = 1
@@ -351,19 +912,33 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
         _ctmul(cc, z1, tmpn)
         _hmul(h0, h1, order_h, theta, tmpn2)
         pcost = c0
-        for i in range(nn):
-            for a in range(k):
-                pcost += 0.5 * tmpn2[i, a] * theta[i, a] - bb[i, a] * theta[i, a]
-                rx[i, a] = tmpn2[i, a] - bb[i, a] - tmpn[i, a]
         gap = 0.0
-        for j in range(p):
-            pcost += lw[j] * t[j]
-            rt[j] = lw[j] - z0[j]
-            rp[j, 0] = s0[j] - t[j]
-            gap += s0[j] * z0[j]
-            for a in range(k):
-                rp[j, a + 1] = s1[j, a] - dv[j, a]
-                gap += s1[j, a] * z1[j, a]
+        if k == 3:              # the loops below with k = 3 literal (unrolled); the same operations
+            for i in range(nn):
+                for a in range(3):
+                    pcost += 0.5 * tmpn2[i, a] * theta[i, a] - bb[i, a] * theta[i, a]
+                    rx[i, a] = tmpn2[i, a] - bb[i, a] - tmpn[i, a]
+            for j in range(p):
+                pcost += lw[j] * t[j]
+                rt[j] = lw[j] - z0[j]
+                rp[j, 0] = s0[j] - t[j]
+                gap += s0[j] * z0[j]
+                for a in range(3):
+                    rp[j, a + 1] = s1[j, a] - dv[j, a]
+                    gap += s1[j, a] * z1[j, a]
+        else:
+            for i in range(nn):
+                for a in range(k):
+                    pcost += 0.5 * tmpn2[i, a] * theta[i, a] - bb[i, a] * theta[i, a]
+                    rx[i, a] = tmpn2[i, a] - bb[i, a] - tmpn[i, a]
+            for j in range(p):
+                pcost += lw[j] * t[j]
+                rt[j] = lw[j] - z0[j]
+                rp[j, 0] = s0[j] - t[j]
+                gap += s0[j] * z0[j]
+                for a in range(k):
+                    rp[j, a + 1] = s1[j, a] - dv[j, a]
+                    gap += s1[j, a] * z1[j, a]
         if gap <= reltol * max(1.0, abs(pcost)):
             status = 0
             break
@@ -373,32 +948,11 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
         it += 1
         mu = gap / p
 
-        # ---- Nesterov–Todd scaling per cone
-        for j in range(p):
-            sn = _jnorm(s0[j], s1[j])
-            zn = _jnorm(z0[j], z1[j])
-            beta[j] = math.sqrt(sn / zn)
-            dot = s0[j] * z0[j]
-            for a in range(k):
-                dot += s1[j, a] * z1[j, a]
-            gam = math.sqrt(max((1.0 + dot / (sn * zn)) / 2.0, 1e-300))
-            wb[j, 0] = (s0[j] / sn + z0[j] / zn) / (2.0 * gam)
-            for a in range(k):
-                wb[j, a + 1] = (s1[j, a] / sn - z1[j, a] / zn) / (2.0 * gam)
-            den = math.sqrt(2.0 * (wb[j, 0] + 1.0))
-            vv[j, 0] = (wb[j, 0] + 1.0) / den
-            for a in range(k):
-                vv[j, a + 1] = wb[j, a + 1] / den
-            vz = vv[j, 0] * z0[j]
-            for a in range(k):
-                vz += vv[j, a + 1] * z1[j, a]
-            lam[j, 0] = beta[j] * (2.0 * vv[j, 0] * vz - z0[j])
-            for a in range(k):
-                lam[j, a + 1] = beta[j] * (2.0 * vv[j, a + 1] * vz + z1[j, a])
-            ib2 = 1.0 / (beta[j] * beta[j])
-            h00[j] = ib2 * (2.0 * wb[j, 0] * wb[j, 0] - 1.0)
-            for a in range(k):
-                h01[j, a] = -ib2 * 2.0 * wb[j, 0] * wb[j, a + 1]
+        # ---- Nesterov–Todd scaling per cone (k = 3: the same loop written out)
+        if k == 3:
+            _nt_scaling3(s0, s1, z0, z1, beta, wb, vv, lam, h00, h01, ib2s, cs, cz)
+        else:
+            _nt_scaling(s0, s1, z0, z1, beta, wb, vv, lam, h00, h01)
 
         # ---- banded Newton matrix  H ⊗ I + Σ C_qᵀ S_q C_q  (upper band storage)
         ab[:, :] = 0.0
@@ -407,25 +961,10 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
                 ab[i * k + a, 0] = h0[i]
                 if order_h == 1 and i < nn - 1:
                     ab[i * k + a, k] = h1[i]
-        for j in range(p):
-            ib2 = 1.0 / (beta[j] * beta[j])
-            cj = 2.0 / (2.0 * wb[j, 0] * wb[j, 0] - 1.0)
-            for a in range(k):
-                for b in range(k):
-                    sm[a, b] = ib2 * ((1.0 if a == b else 0.0) - cj * wb[j, a + 1] * wb[j, b + 1])
-            for i1 in range(w):
-                r0 = (j + i1) * k
-                for i2 in range(i1, w):
-                    f = cc[j, i1] * cc[j, i2]
-                    off = (i2 - i1) * k
-                    if i1 == i2:
-                        for a in range(k):
-                            for b in range(a, k):
-                                ab[r0 + a, b - a] += f * sm[a, b]
-                    else:
-                        for a in range(k):
-                            for b in range(k):
-                                ab[r0 + a, off + b - a] += f * sm[a, b]
+        if k == 3 and w == 3:
+            _assemble3(ab, cc, wb, ib2s)
+        else:
+            _assemble(ab, cc, beta, wb, sm)
         if not band_cholesky(ab, bw):
             status = 2
             break
@@ -436,44 +975,29 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
         for j in range(p):
             for a in range(K):
                 rs[j, a] = -lam[j, a]
-        _kkt_solve(cc, k, ab, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
-                   dxa, dta, dsa, dza)
-        alpha = min(1.0, _max_step(s0, s1, dsa), _max_step(z0, z1, dza))
+        if k == 3:
+            _kkt_solve3(cc, ab, bw, dinv, beta, vv, wb, h00, h01, ib2s, rx, rt, rp, rs, g, tmpn, tmpp, rhs,
+                        dxa, dta, dsa, dza)
+            alpha = min(1.0, _max_step3(s0, s1, cs, dsa, z0, z1, cz, dza))
+        else:
+            _kkt_solve(cc, k, ab, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
+                       dxa, dta, dsa, dza)
+            alpha = min(1.0, _max_step(s0, s1, dsa), _max_step(z0, z1, dza))
         sigma = (1.0 - alpha) ** 3
 
         # ---- corrector: rs = λ ⦸ (−λ∘λ − (W⁻¹ds_a)∘(W dz_a) + σ μ e)
-        for j in range(p):
-            jvd = vv[j, 0] * dsa[j, 0]
-            vd = vv[j, 0] * dza[j, 0]
-            for a in range(k):
-                jvd -= vv[j, a + 1] * dsa[j, a + 1]
-                vd += vv[j, a + 1] * dza[j, a + 1]
-            ib = 1.0 / beta[j]
-            as0 = ib * (2.0 * vv[j, 0] * jvd - dsa[j, 0])
-            az0 = beta[j] * (2.0 * vv[j, 0] * vd - dza[j, 0])
-            ll = lam[j, 0] * lam[j, 0]
-            sz = as0 * az0
-            for a in range(k):
-                asa = ib * (-2.0 * vv[j, a + 1] * jvd + dsa[j, a + 1])
-                aza = beta[j] * (2.0 * vv[j, a + 1] * vd + dza[j, a + 1])
-                ll += lam[j, a + 1] * lam[j, a + 1]
-                sz += asa * aza
-                g[j, a + 1] = -2.0 * lam[j, 0] * lam[j, a + 1] - (as0 * aza + az0 * asa)
-            b0 = -ll - sz + sigma * mu
-            l0 = lam[j, 0]
-            nl = 0.0
-            lb1 = 0.0
-            for a in range(k):
-                nl += lam[j, a + 1] * lam[j, a + 1]
-                lb1 += lam[j, a + 1] * g[j, a + 1]
-            nl = math.sqrt(nl)
-            x0 = (l0 * b0 - lb1) / ((l0 - nl) * (l0 + nl))
-            rs[j, 0] = x0
-            for a in range(k):
-                rs[j, a + 1] = (g[j, a + 1] - x0 * lam[j, a + 1]) / l0
-        _kkt_solve(cc, k, ab, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
-                   dxc, dtc, dsc, dzc)
-        alpha = min(1.0, 0.99 * min(_max_step(s0, s1, dsc), _max_step(z0, z1, dzc)))
+        if k == 3:
+            _corrector3(vv, dsa, dza, beta, lam, g, rs, sigma, mu)
+        else:
+            _corrector(vv, dsa, dza, beta, lam, g, rs, sigma, mu)
+        if k == 3:
+            _kkt_solve3(cc, ab, bw, dinv, beta, vv, wb, h00, h01, ib2s, rx, rt, rp, rs, g, tmpn, tmpp, rhs,
+                        dxc, dtc, dsc, dzc)
+            alpha = min(1.0, 0.99 * _max_step3(s0, s1, cs, dsc, z0, z1, cz, dzc))
+        else:
+            _kkt_solve(cc, k, ab, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
+                       dxc, dtc, dsc, dzc)
+            alpha = min(1.0, 0.99 * min(_max_step(s0, s1, dsc), _max_step(z0, z1, dzc)))
 
         # ---- update
         for i in range(nn):

@@ -178,6 +178,93 @@ def test_band_cholesky_matches_the_numpy_reference():
     assert not kern.band_cholesky(bad, bw)
 
 
+@pytest.mark.parametrize("n", [5, 9, 12, 61])
+def test_bandwidth_8_kernels_are_bit_identical_to_the_general_loops(n):
+    # the written-out half-bandwidth-8 factor and solve (the k = 3, order-2 Newton matrix) against the general
+    # loops, run on the same matrix stored with one more (zero) diagonal: the same operations in the same order
+    rng = np.random.default_rng(n)
+    ub = rng.normal(size=(n, 9)) * 0.4
+    ub[:, 0] = 6.0 + rng.random(n)
+    for d in range(1, 9):
+        ub[n - d:, d] = 0.0
+    pad = np.zeros((n, 10))
+    pad[:, :9] = ub
+    b = rng.normal(size=n)
+    A = np.diag(ub[:, 0])
+    for d in range(1, min(9, n)):
+        A += np.diag(ub[: n - d, d], d) + np.diag(ub[: n - d, d], -d)
+    fac, fac9 = ub.copy(), pad.copy()
+    assert kern.band_cholesky(fac, 8) and kern.band_cholesky(fac9, 9)
+    assert np.array_equal(fac, fac9[:, :9]) and not fac9[:, 9].any()
+    x, x9 = b.copy(), b.copy()
+    kern.band_solve_inv(fac, 8, 1.0 / fac[:, 0], x)
+    kern.band_solve_inv(fac9, 9, 1.0 / fac9[:, 0], x9)
+    assert np.array_equal(x, x9)
+    np.testing.assert_allclose(A @ x, b, rtol=1e-12, atol=1e-12)
+    bad = ub.copy()
+    bad[n // 2, 0] = -1.0
+    assert not kern.band_cholesky(bad, 8)
+
+
+def test_k3_interior_point_kernels_are_bit_identical_to_the_general_ones():
+    # the k = 3 loops of `pdip_general` written out (scaling, Newton matrix, corrector, Newton solve, step
+    # lengths) against the general-k kernels on random interior points of the cones
+    rng = np.random.default_rng(3)
+    p, k, nn = 40, 3, 42
+    cc = np.tile(kern.diff_coeffs(2), (p, 1)) * rng.uniform(0.5, 2.0, (p, 1))
+
+    def interior():
+        u1 = rng.normal(size=(p, k))
+        return np.linalg.norm(u1, axis=1) + rng.uniform(0.01, 2.0, p), u1
+
+    s0, s1 = interior()
+    z0, z1 = interior()
+    out = [[np.empty(p), np.empty((p, k + 1)), np.empty((p, k + 1)), np.empty((p, k + 1)), np.empty(p),
+            np.empty((p, k))] for _ in range(2)]
+    ib2s, cs, cz = np.empty(p), np.empty(p), np.empty(p)
+    kern._nt_scaling(s0, s1, z0, z1, *out[0])
+    kern._nt_scaling3(s0, s1, z0, z1, *out[1], ib2s, cs, cz)
+    for a, b in zip(*out, strict=True):
+        assert np.array_equal(a, b)
+    beta, wb, vv, lam, h00, h01 = out[0]
+    assert np.array_equal(ib2s, 1.0 / (beta * beta))
+    np.testing.assert_allclose(cs, s0 ** 2 - (s1 ** 2).sum(axis=1), rtol=1e-9)
+    np.testing.assert_allclose(cz, z0 ** 2 - (z1 ** 2).sum(axis=1), rtol=1e-9)
+
+    ab = np.zeros((nn * k, 9))
+    ab[:, 0] = 1.0
+    ab3 = ab.copy()
+    kern._assemble(ab, cc, beta, wb, np.empty((k, k)))
+    kern._assemble3(ab3, cc, wb, ib2s)
+    assert np.array_equal(ab, ab3)
+    assert kern.band_cholesky(ab, 8)
+    dinv = 1.0 / ab[:, 0]
+
+    rx = rng.normal(size=(nn, k))
+    rt, rp, rs = rng.normal(size=p), rng.normal(size=(p, k + 1)), -lam
+    res = []
+    for three in (False, True):
+        dx, dt, ds, dz = np.empty((nn, k)), np.empty(p), np.empty((p, k + 1)), np.empty((p, k + 1))
+        g, tmpn, tmpp, rhs = np.empty((p, k + 1)), np.empty((nn, k)), np.empty((p, k)), np.empty(nn * k)
+        if three:
+            kern._kkt_solve3(cc, ab, 8, dinv, beta, vv, wb, h00, h01, ib2s, rx, rt, rp, rs, g, tmpn, tmpp, rhs,
+                             dx, dt, ds, dz)
+        else:
+            kern._kkt_solve(cc, k, ab, 8, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, np.empty((p, k + 1)),
+                            tmpn, tmpp, rhs, dx, dt, ds, dz)
+        res.append((dx, dt, ds, dz, g))
+    for a, b in zip(*res, strict=True):
+        assert np.array_equal(a, b)
+    dx, dt, ds, dz, g = res[0]
+    step = kern._max_step3(s0, s1, cs, ds, z0, z1, cz, dz)
+    assert step == min(kern._max_step(s0, s1, ds), kern._max_step(z0, z1, dz)) and 0.0 < step < np.inf
+
+    rsc, rsc3, g3 = np.empty((p, k + 1)), np.empty((p, k + 1)), g.copy()
+    kern._corrector(vv, ds, dz, beta, lam, g, rsc, 0.3, 0.7)
+    kern._corrector3(vv, ds, dz, beta, lam, g3, rsc3, 0.3, 0.7)
+    assert np.array_equal(rsc, rsc3) and np.array_equal(g[:, 1:], g3[:, 1:])
+
+
 def test_soc_step_length():
     # (u0, u1) = (1, 0) moving along (0, 1): boundary where 1 = alpha
     assert kern._soc_step(1.0, np.array([0.0, 0.0]), 0.0, np.array([1.0, 0.0])) == pytest.approx(1.0)
