@@ -157,6 +157,9 @@ def _band_cholesky8(ub):
 def band_solve(ub, bw, b):
     """Solve Rᵀ R x = b in place of `b` with the factor of `band_cholesky`."""
     n = ub.shape[0]
+    if bw == 8 and n > 8:
+        _band_solve8(ub, b)
+        return
     for j in range(n):
         b[j] /= ub[j, 0]
         f = b[j]
@@ -167,6 +170,81 @@ def band_solve(ub, bw, b):
         for d in range(1, min(bw, n - 1 - j) + 1):
             s -= ub[j, d] * b[j + d]
         b[j] = s / ub[j, 0]
+
+
+@njit(cache=True, error_model="numpy")
+def _band_solve8(ub, b):
+    """`band_solve` for half-bandwidth 8 and n > 8 with the neighbouring entries in locals (as
+    `_band_solve_inv8`): the same operations in the same order (bit-identical).
+    """
+    n = ub.shape[0]
+    j0 = n - 8
+    c0 = b[0]
+    c1 = b[1]
+    c2 = b[2]
+    c3 = b[3]
+    c4 = b[4]
+    c5 = b[5]
+    c6 = b[6]
+    c7 = b[7]
+    for j in range(j0):
+        c8 = b[j + 8]
+        f = c0 / ub[j, 0]
+        b[j] = f
+        c0 = c1 - ub[j, 1] * f
+        c1 = c2 - ub[j, 2] * f
+        c2 = c3 - ub[j, 3] * f
+        c3 = c4 - ub[j, 4] * f
+        c4 = c5 - ub[j, 5] * f
+        c5 = c6 - ub[j, 6] * f
+        c6 = c7 - ub[j, 7] * f
+        c7 = c8 - ub[j, 8] * f
+    b[j0] = c0
+    b[j0 + 1] = c1
+    b[j0 + 2] = c2
+    b[j0 + 3] = c3
+    b[j0 + 4] = c4
+    b[j0 + 5] = c5
+    b[j0 + 6] = c6
+    b[j0 + 7] = c7
+    for j in range(j0, n):
+        b[j] /= ub[j, 0]
+        f = b[j]
+        for d in range(1, n - j):
+            b[j + d] -= ub[j, d] * f
+    for j in range(n - 1, j0 - 1, -1):
+        s = b[j]
+        for d in range(1, n - j):
+            s -= ub[j, d] * b[j + d]
+        b[j] = s / ub[j, 0]
+    x1 = b[j0]
+    x2 = b[j0 + 1]
+    x3 = b[j0 + 2]
+    x4 = b[j0 + 3]
+    x5 = b[j0 + 4]
+    x6 = b[j0 + 5]
+    x7 = b[j0 + 6]
+    x8 = b[j0 + 7]
+    for j in range(j0 - 1, -1, -1):
+        s = b[j]
+        s -= ub[j, 1] * x1
+        s -= ub[j, 2] * x2
+        s -= ub[j, 3] * x3
+        s -= ub[j, 4] * x4
+        s -= ub[j, 5] * x5
+        s -= ub[j, 6] * x6
+        s -= ub[j, 7] * x7
+        s -= ub[j, 8] * x8
+        s = s / ub[j, 0]
+        b[j] = s
+        x8 = x7
+        x7 = x6
+        x6 = x5
+        x5 = x4
+        x4 = x3
+        x3 = x2
+        x2 = x1
+        x1 = s
 
 
 @njit(cache=True, error_model="numpy")
@@ -1323,6 +1401,95 @@ def _restricted_objective(order_h, nn, nk, h0, h1, bb, cc, lwk, theta, v):
 
 
 @njit(cache=True, error_model="numpy")
+def _newton_hessian3(nk, cc, lwk, v, nvs, grad, ub):
+    """The penalty's part of `_newton_restricted`'s gradient and Hessian for k = 3, order 2 (w = 3), written
+    out: the same operations, each entry's terms in the same order (q ascending); nvs[q] = ‖v_q‖.
+    """
+    for q in range(nk):
+        nv = nvs[q]
+        f = lwk[q] / nv
+        v0 = v[q, 0]
+        v1 = v[q, 1]
+        v2 = v[q, 2]
+        c0 = cc[q, 0]
+        c1 = cc[q, 1]
+        c2 = cc[q, 2]
+        grad[q, 0] += c0 * f * v0
+        grad[q, 1] += c0 * f * v1
+        grad[q, 2] += c0 * f * v2
+        grad[q + 1, 0] += c1 * f * v0
+        grad[q + 1, 1] += c1 * f * v1
+        grad[q + 1, 2] += c1 * f * v2
+        grad[q + 2, 0] += c2 * f * v0
+        grad[q + 2, 1] += c2 * f * v1
+        grad[q + 2, 2] += c2 * f * v2
+        n2 = nv * nv
+        p00 = -v0 * v0 / n2 + 1.0
+        p01 = -v0 * v1 / n2
+        p02 = -v0 * v2 / n2
+        p11 = -v1 * v1 / n2 + 1.0
+        p12 = -v1 * v2 / n2
+        p22 = -v2 * v2 / n2 + 1.0
+        ff = c0 * c0 * f
+        r = 3 * q
+        ub[r, 0] += ff * p00
+        ub[r, 1] += ff * p01
+        ub[r, 2] += ff * p02
+        ub[r + 1, 0] += ff * p11
+        ub[r + 1, 1] += ff * p12
+        ub[r + 2, 0] += ff * p22
+        ff = c0 * c1 * f
+        r = 3 * q
+        ub[r, 3] += ff * p00
+        ub[r, 4] += ff * p01
+        ub[r, 5] += ff * p02
+        ub[r + 1, 2] += ff * p01
+        ub[r + 1, 3] += ff * p11
+        ub[r + 1, 4] += ff * p12
+        ub[r + 2, 1] += ff * p02
+        ub[r + 2, 2] += ff * p12
+        ub[r + 2, 3] += ff * p22
+        ff = c0 * c2 * f
+        r = 3 * q
+        ub[r, 6] += ff * p00
+        ub[r, 7] += ff * p01
+        ub[r, 8] += ff * p02
+        ub[r + 1, 5] += ff * p01
+        ub[r + 1, 6] += ff * p11
+        ub[r + 1, 7] += ff * p12
+        ub[r + 2, 4] += ff * p02
+        ub[r + 2, 5] += ff * p12
+        ub[r + 2, 6] += ff * p22
+        ff = c1 * c1 * f
+        r = 3 * q + 3
+        ub[r, 0] += ff * p00
+        ub[r, 1] += ff * p01
+        ub[r, 2] += ff * p02
+        ub[r + 1, 0] += ff * p11
+        ub[r + 1, 1] += ff * p12
+        ub[r + 2, 0] += ff * p22
+        ff = c1 * c2 * f
+        r = 3 * q + 3
+        ub[r, 3] += ff * p00
+        ub[r, 4] += ff * p01
+        ub[r, 5] += ff * p02
+        ub[r + 1, 2] += ff * p01
+        ub[r + 1, 3] += ff * p11
+        ub[r + 1, 4] += ff * p12
+        ub[r + 2, 1] += ff * p02
+        ub[r + 2, 2] += ff * p12
+        ub[r + 2, 3] += ff * p22
+        ff = c2 * c2 * f
+        r = 3 * q + 6
+        ub[r, 0] += ff * p00
+        ub[r, 1] += ff * p01
+        ub[r, 2] += ff * p02
+        ub[r + 1, 0] += ff * p11
+        ub[r + 1, 1] += ff * p12
+        ub[r + 2, 0] += ff * p22
+
+
+@njit(cache=True, error_model="numpy")
 def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, maxit, ub, rhs, grad, v, v_new,
                        dv, vdv, dvv, collapse):
     """Damped Newton on the smooth restricted objective from a start where every knot moves (v_q ≠ 0).
@@ -1343,7 +1510,10 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
     for q in range(nk):
         if collapse[q]:
             return -(q + 1)
+    nvs = np.empty(nk)          # ‖v_q‖ of the current point
     for _ in range(maxit):
+        for q in range(nk):
+            nvs[q] = _unorm(v, q)
         # gradient and Hessian  H ⊗ I + Σ C_qᵀ (lw/‖v‖)(I − v̂ v̂ᵀ) C_q
         for i in range(nvar):
             for d in range(bw + 1):
@@ -1361,24 +1531,27 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
                     if i > 0:
                         gg += h1[i - 1] * theta[i - 1, a]
                 grad[i, a] = gg
-        for q in range(nk):
-            nv = _unorm(v, q)
-            f = lwk[q] / nv
-            for i in range(w):
-                for a in range(k):
-                    grad[q + i, a] += cc[q, i] * f * v[q, a]
-            for i1 in range(w):
-                r0 = (q + i1) * k
-                for i2 in range(i1, w):
-                    ff = cc[q, i1] * cc[q, i2] * f
-                    off = (i2 - i1) * k
+        if k == 3 and w == 3:
+            _newton_hessian3(nk, cc, lwk, v, nvs, grad, ub)
+        else:
+            for q in range(nk):
+                nv = _unorm(v, q)
+                f = lwk[q] / nv
+                for i in range(w):
                     for a in range(k):
-                        b0 = a if i1 == i2 else 0
-                        for b in range(b0, k):
-                            pab = -v[q, a] * v[q, b] / (nv * nv)
-                            if a == b:
-                                pab += 1.0
-                            ub[r0 + a, off + b - a] += ff * pab
+                        grad[q + i, a] += cc[q, i] * f * v[q, a]
+                for i1 in range(w):
+                    r0 = (q + i1) * k
+                    for i2 in range(i1, w):
+                        ff = cc[q, i1] * cc[q, i2] * f
+                        off = (i2 - i1) * k
+                        for a in range(k):
+                            b0 = a if i1 == i2 else 0
+                            for b in range(b0, k):
+                                pab = -v[q, a] * v[q, b] / (nv * nv)
+                                if a == b:
+                                    pab += 1.0
+                                ub[r0 + a, off + b - a] += ff * pab
         for i in range(nvar):
             ub[i, 0] += 1e-13 * max(scale, 1e-300)
         if not band_cholesky(ub[:nvar], bw):
@@ -1407,7 +1580,7 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
                 dhd += di * hd
         gpen = 0.0
         for q in range(nk):
-            nv = _unorm(v, q)
+            nv = nvs[q]
             vd = 0.0
             dd = 0.0
             for a in range(k):
@@ -1431,7 +1604,7 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
         for _ls in range(40):
             df = step * gq + 0.5 * step * step * dhd
             for q in range(nk):
-                nv = _unorm(v, q)
+                nv = nvs[q]
                 d2 = 2.0 * step * vdv[q] + step * step * dvv[q]        # ‖v + s Δv‖² − ‖v‖²
                 nn2 = nv * nv + d2
                 nnew = math.sqrt(nn2) if nn2 > 0.0 else 0.0
@@ -1450,7 +1623,7 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
             dot = 0.0
             for a in range(k):
                 dot += v[q, a] * v_new[q, a]
-            collapse[q] = dot <= 0.0 or _unorm(v_new, q) < 1e-6 * _unorm(v, q)
+            collapse[q] = dot <= 0.0 or _unorm(v_new, q) < 1e-6 * nvs[q]
             if collapse[q]:
                 worst = q
         if worst >= 0:

@@ -201,6 +201,11 @@ def test_bandwidth_8_kernels_are_bit_identical_to_the_general_loops(n):
     kern.band_solve_inv(fac9, 9, 1.0 / fac9[:, 0], x9)
     assert np.array_equal(x, x9)
     np.testing.assert_allclose(A @ x, b, rtol=1e-12, atol=1e-12)
+    xd, xd9 = b.copy(), b.copy()                                # Newton's solve (divisions)
+    kern.band_solve(fac, 8, xd)
+    kern.band_solve(fac9, 9, xd9)
+    assert np.array_equal(xd, xd9)
+    np.testing.assert_allclose(xd, x, rtol=1e-12, atol=1e-12)
     bad = ub.copy()
     bad[n // 2, 0] = -1.0
     assert not kern.band_cholesky(bad, 8)
@@ -263,6 +268,32 @@ def test_k3_interior_point_kernels_are_bit_identical_to_the_general_ones():
     kern._corrector(vv, ds, dz, beta, lam, g, rsc, 0.3, 0.7)
     kern._corrector3(vv, ds, dz, beta, lam, g3, rsc3, 0.3, 0.7)
     assert np.array_equal(rsc, rsc3) and np.array_equal(g[:, 1:], g3[:, 1:])
+
+
+def test_newton_hessian_kernel_matches_the_numpy_reference():
+    # Σ_q C_qᵀ (lw_q/‖v_q‖)(I − v̂ v̂ᵀ) C_q and Σ_q C_qᵀ lw_q v̂_q for k = 3, order 2, in upper band storage
+    rng = np.random.default_rng(5)
+    nk, k = 30, 3
+    nn = nk + 2
+    cc = rng.normal(size=(nk, 3))
+    lwk = rng.uniform(0.5, 3.0, nk)
+    v = rng.normal(size=(nk, k))
+    nvs = np.linalg.norm(v, axis=1)
+    grad0, ub0 = rng.normal(size=(nn, k)), rng.normal(size=(nn * k, 9))
+    grad, ub = grad0.copy(), ub0.copy()
+    kern._newton_hessian3(nk, cc, lwk, v, nvs, grad, ub)
+    Hd = np.zeros((nn * k, nn * k))
+    gd = np.zeros((nn, k))
+    for q in range(nk):
+        C = np.kron(cc[q][None, :], np.eye(k))                  # (k, 3k) on nodes q … q + 2
+        vh = v[q] / nvs[q]
+        sl = slice(q * k, (q + 3) * k)
+        Hd[sl, sl] += C.T @ ((lwk[q] / nvs[q]) * (np.eye(k) - np.outer(vh, vh))) @ C
+        gd[q:q + 3] += np.outer(cc[q], lwk[q] * vh)
+    np.testing.assert_allclose(grad - grad0, gd, rtol=1e-10, atol=1e-12)
+    for d in range(9):
+        np.testing.assert_allclose(ub[: nn * k - d, d] - ub0[: nn * k - d, d], np.diag(Hd, d), rtol=1e-10,
+                                   atol=1e-12)
 
 
 def test_soc_step_length():
