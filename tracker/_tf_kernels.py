@@ -1980,7 +1980,7 @@ def hinge_rss_grid(t, y, m, taus, out):
 
 
 @njit(cache=True, error_model="numpy")
-def _grid_rss(start, stop, step, grid, rss, t, y, m, c0, c1, c2, cy0, cy1, bw):
+def _grid_rss(start, stop, step, grid, rss, t, y, m, c0, c1, c2, cy0, cy1):
     """`_hinge_rss_ws` on the grid np.arange(start, stop, step) would give (start + i · step), written into
     grid and rss (new arrays when they are too short): (grid, rss, grid length).
     """
@@ -1990,7 +1990,7 @@ def _grid_rss(start, stop, step, grid, rss, t, y, m, c0, c1, c2, cy0, cy1, bw):
         rss = np.empty(g_n)
     for i in range(g_n):
         grid[i] = start + i * step
-    _hinge_rss_ws(t, y, m, grid, g_n, rss, c0, c1, c2, cy0, cy1, bw)
+    _hinge_rss_ws(t, y, m, grid, g_n, rss, c0, c1, c2, cy0, cy1)
     return grid, rss, g_n
 
 
@@ -2024,7 +2024,6 @@ def refine_times(t, y, m, times, lo, hi, out):
     c2 = np.empty(n + 1)
     cy0 = np.empty((n + 1, k))
     cy1 = np.empty((n + 1, k))
-    bw = np.empty((3, k))
     grid = np.empty(32)
     rss = np.empty(32)
     for i in range(K):
@@ -2040,10 +2039,10 @@ def refine_times(t, y, m, times, lo, hi, out):
         ts = t[s0:s1]
         ys = y[s0:s1]
         ws = m[s0:s1]
-        grid, rss, g_n = _grid_rss(a, b + 1e-9, 0.2, grid, rss, ts, ys, ws, c0, c1, c2, cy0, cy1, bw)
+        grid, rss, g_n = _grid_rss(a, b + 1e-9, 0.2, grid, rss, ts, ys, ws, c0, c1, c2, cy0, cy1)
         best = grid[np.argmin(rss[:g_n])]
         grid, rss, g_n = _grid_rss(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid, rss, ts, ys, ws,
-                                   c0, c1, c2, cy0, cy1, bw)
+                                   c0, c1, c2, cy0, cy1)
         j = np.argmin(rss[:g_n])
         best = grid[j]
         if 0 < j < g_n - 1:
@@ -2176,13 +2175,13 @@ def hinge_rss_sorted(t, y, m, taus, out):
     """
     n, k = y.shape
     _hinge_rss_ws(t, y, m, taus, taus.shape[0], out, np.empty(n + 1), np.empty(n + 1), np.empty(n + 1),
-                  np.empty((n + 1, k)), np.empty((n + 1, k)), np.empty((3, k)))
+                  np.empty((n + 1, k)), np.empty((n + 1, k)))
 
 
 @njit(cache=True, error_model="numpy")
-def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1, b):
+def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1):
     """`hinge_rss_sorted` on the first G taus with caller-provided work arrays (c0, c1, c2 of length ≥ n + 1,
-    cy0, cy1 of shape ≥ (n + 1, k), b of shape (3, k)): no allocation per call.
+    cy0, cy1 of shape ≥ (n + 1, k)): no allocation per call.
     """
     n, k = y.shape
     if n == 0:
@@ -2208,19 +2207,25 @@ def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1, b):
             cy0[i, a] = cy0[i + 1, a] + w * y[i, a]
             cy1[i, a] = cy1[i + 1, a] + w * s * y[i, a]
             syy += w * y[i, a] * y[i, a]
+    r = 0
     for g in range(G):
         tau = taus[g] - t0
-        r = np.searchsorted(t, taus[g], side="right")    # points with t > τ (t = τ adds h = 0)
+        # r = np.searchsorted(t, τ, side="right"), the points with t > τ (t = τ adds h = 0), by moving on
+        # from the previous τ's r (the grids are increasing: a step or two instead of a binary search)
+        x = taus[g]
+        if x == x:
+            while r < n and t[r] <= x:
+                r += 1
+            while r > 0 and t[r - 1] > x:
+                r -= 1
+        else:
+            r = np.searchsorted(t, x, side="right")
         g00 = c0[0]
         g01 = c1[0] - tau * c0[0]
         g11 = c2[0] - 2.0 * tau * c1[0] + tau * tau * c0[0]
         g02 = c1[r] - tau * c0[r]
         g22 = c2[r] - 2.0 * tau * c1[r] + tau * tau * c0[r]
         g12 = g22
-        for a in range(k):
-            b[0, a] = cy0[0, a]
-            b[1, a] = cy1[0, a] - tau * cy0[0, a]
-            b[2, a] = cy1[r, a] - tau * cy0[r, a]
         ridge = 1e-12 * (g00 + g11 + g22)
         l00 = math.sqrt(g00 + ridge)
         l10 = g01 / l00
@@ -2229,10 +2234,10 @@ def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1, b):
         l21 = (g12 - l20 * l10) / l11
         l22 = math.sqrt(max(g22 + ridge - l20 * l20 - l21 * l21, 1e-300))
         fit = 0.0
-        for a in range(k):
-            z0 = b[0, a] / l00
-            z1 = (b[1, a] - l10 * z0) / l11
-            z2 = (b[2, a] - l20 * z0 - l21 * z1) / l22
+        for a in range(k):          # the right-hand side b_a = (Σ w y, Σ w (t − τ) y, Σ_{t > τ} w (t − τ) y)
+            z0 = cy0[0, a] / l00
+            z1 = (cy1[0, a] - tau * cy0[0, a] - l10 * z0) / l11
+            z2 = (cy1[r, a] - tau * cy0[r, a] - l20 * z0 - l21 * z1) / l22
             fit += z0 * z0 + z1 * z1 + z2 * z2
         out[g] = syy - fit
 

@@ -438,6 +438,14 @@ def test_hinge_rss_kernel_matches_the_numpy_reference():
         kern.hinge_rss_sorted(t + shift, y, m, taus + shift, out)
         np.testing.assert_allclose(out, ref, rtol=1e-9, atol=1e-7)
         assert np.argmin(out) == np.argmin(ref)
+    # τ in any order, on and off the data's times (the kernel walks to each τ's split point from the last one)
+    tq = np.concatenate([taus, t[::7], [t[0] - 1.0, t[-1] + 1.0]])
+    perm = rng.permutation(tq.shape[0])
+    srt, shuf = np.empty(tq.shape[0]), np.empty(tq.shape[0])
+    kern.hinge_rss_sorted(t, y, m, np.sort(tq), srt)
+    kern.hinge_rss_sorted(t, y, m, tq[perm], shuf)
+    assert np.array_equal(shuf, srt[np.argsort(np.argsort(tq))][perm])
+    np.testing.assert_allclose(shuf, tf._hinge_rss(t, y, m, tq[perm]), rtol=1e-9, atol=1e-7)
 
 
 def test_spline_and_prune_kernels_match_the_numpy_reference():
