@@ -55,7 +55,7 @@ def band_cholesky(ub, bw):
     """
     n = ub.shape[0]
     if bw == 8:
-        return _band_cholesky8(ub)
+        return _band_cholesky8(ub, np.empty(n))
     for j in range(n):
         piv = ub[j, 0]
         if not piv > 0.0:
@@ -75,10 +75,10 @@ def band_cholesky(ub, bw):
 
 
 @njit(cache=True, error_model="numpy")
-def _band_cholesky8(ub):
+def _band_cholesky8(ub, dinv):
     """`band_cholesky` for half-bandwidth 8 (k = 3, order 2: the interior point's Newton matrix), the update
     of the 8 rows below each pivot written out: the same operations in the same order (bit-identical factor),
-    about twice as fast.
+    about twice as fast. Also stores the pivots' reciprocals 1 / R[j, j] in dinv (for `band_solve_inv`).
     """
     n = ub.shape[0]
     for j in range(n):
@@ -88,6 +88,7 @@ def _band_cholesky8(ub):
         r = math.sqrt(piv)
         ub[j, 0] = r
         inv = 1.0 / r
+        dinv[j] = inv
         if j + 8 < n:
             u1 = ub[j, 1] * inv
             ub[j + 1, 0] -= u1 * u1                 # the next pivot first: it is on the critical path
@@ -1043,11 +1044,16 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
             _assemble3(ab, cc, wb, ib2s)
         else:
             _assemble(ab, cc, beta, wb, sm)
-        if not band_cholesky(ab, bw):
-            status = 2
-            break
-        for i in range(N):
-            dinv[i] = 1.0 / ab[i, 0]
+        if bw == 8:
+            if not _band_cholesky8(ab, dinv):      # the reciprocals 1 / R[i, i] come with the factor
+                status = 2
+                break
+        else:
+            if not band_cholesky(ab, bw):
+                status = 2
+                break
+            for i in range(N):
+                dinv[i] = 1.0 / ab[i, 0]
 
         # ---- predictor (affine) direction: rs = −λ
         for j in range(p):

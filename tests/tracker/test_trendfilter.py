@@ -196,6 +196,9 @@ def test_bandwidth_8_kernels_are_bit_identical_to_the_general_loops(n):
     fac, fac9 = ub.copy(), pad.copy()
     assert kern.band_cholesky(fac, 8) and kern.band_cholesky(fac9, 9)
     assert np.array_equal(fac, fac9[:, :9]) and not fac9[:, 9].any()
+    fac8, dinv = ub.copy(), np.empty(n)                         # the interior point's call: with 1 / R[j, j]
+    assert kern._band_cholesky8(fac8, dinv)
+    assert np.array_equal(fac8, fac) and np.array_equal(dinv, 1.0 / fac[:, 0])
     x, x9 = b.copy(), b.copy()
     kern.band_solve_inv(fac, 8, 1.0 / fac[:, 0], x)
     kern.band_solve_inv(fac9, 9, 1.0 / fac9[:, 0], x9)
