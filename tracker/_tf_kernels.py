@@ -856,11 +856,25 @@ def _kkt_solve3(cc, lb, bw, dinv, beta, vv, wb, h00, h01, ib2s, rx, rt, rp, rs, 
         tmpp[j, 0] = ib2 * (-2.0 * w1 * wg + g1) - h01[j, 0] * bt / hj
         tmpp[j, 1] = ib2 * (-2.0 * w2 * wg + g2) - h01[j, 1] * bt / hj
         tmpp[j, 2] = ib2 * (-2.0 * w3 * wg + g3) - h01[j, 2] * bt / hj
-    _ctmul(cc, tmpp, tmpn)
-    for i in range(nn):
-        rhs[3 * i] = -rx[i, 0] + tmpn[i, 0]
-        rhs[3 * i + 1] = -rx[i, 1] + tmpn[i, 1]
-        rhs[3 * i + 2] = -rx[i, 2] + tmpn[i, 2]
+    if cc.shape[1] == 3:
+        # rhs = −rx + Σ C_qᵀ tmpp_q, each node's terms gathered in the order (q ascending, from 0.0) in
+        # which `_ctmul` adds them
+        for i in range(nn):
+            for a in range(3):
+                s = 0.0
+                if 2 <= i < p + 2:
+                    s += cc[i - 2, 2] * tmpp[i - 2, a]
+                if 1 <= i < p + 1:
+                    s += cc[i - 1, 1] * tmpp[i - 1, a]
+                if i < p:
+                    s += cc[i, 0] * tmpp[i, a]
+                rhs[3 * i + a] = -rx[i, a] + s
+    else:
+        _ctmul(cc, tmpp, tmpn)
+        for i in range(nn):
+            rhs[3 * i] = -rx[i, 0] + tmpn[i, 0]
+            rhs[3 * i + 1] = -rx[i, 1] + tmpn[i, 1]
+            rhs[3 * i + 2] = -rx[i, 2] + tmpn[i, 2]
     band_solve_inv(lb, bw, dinv, rhs)
     for i in range(nn):
         dx[i, 0] = rhs[3 * i]
@@ -987,25 +1001,41 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
     pcost = 0.0
     while True:
         # ---- residuals, gap, objective
-        _cmul(cc, theta, dv)
-        _ctmul(cc, z1, tmpn)
-        _hmul(h0, h1, order_h, theta, tmpn2)
         pcost = c0
         gap = 0.0
-        if k == 3:              # the loops below with k = 3 literal (unrolled); the same operations
+        if k == 3 and w == 3:
+            # the general loops below with Hθ, Σ C_qᵀ z1_q (gathered: each node's terms in the order q
+            # ascending, from 0.0 as `_ctmul` adds them) and C θ computed in place; the same operations
             for i in range(nn):
                 for a in range(3):
-                    pcost += 0.5 * tmpn2[i, a] * theta[i, a] - bb[i, a] * theta[i, a]
-                    rx[i, a] = tmpn2[i, a] - bb[i, a] - tmpn[i, a]
+                    hx = h0[i] * theta[i, a]
+                    if order_h == 1:
+                        if i < nn - 1:
+                            hx += h1[i] * theta[i + 1, a]
+                        if i > 0:
+                            hx += h1[i - 1] * theta[i - 1, a]
+                    ctz = 0.0
+                    if 2 <= i < p + 2:
+                        ctz += cc[i - 2, 2] * z1[i - 2, a]
+                    if 1 <= i < p + 1:
+                        ctz += cc[i - 1, 1] * z1[i - 1, a]
+                    if i < p:
+                        ctz += cc[i, 0] * z1[i, a]
+                    pcost += 0.5 * hx * theta[i, a] - bb[i, a] * theta[i, a]
+                    rx[i, a] = hx - bb[i, a] - ctz
             for j in range(p):
                 pcost += lw[j] * t[j]
                 rt[j] = lw[j] - z0[j]
                 rp[j, 0] = s0[j] - t[j]
                 gap += s0[j] * z0[j]
                 for a in range(3):
-                    rp[j, a + 1] = s1[j, a] - dv[j, a]
+                    dva = cc[j, 0] * theta[j, a] + cc[j, 1] * theta[j + 1, a] + cc[j, 2] * theta[j + 2, a]
+                    rp[j, a + 1] = s1[j, a] - dva
                     gap += s1[j, a] * z1[j, a]
         else:
+            _cmul(cc, theta, dv)
+            _ctmul(cc, z1, tmpn)
+            _hmul(h0, h1, order_h, theta, tmpn2)
             for i in range(nn):
                 for a in range(k):
                     pcost += 0.5 * tmpn2[i, a] * theta[i, a] - bb[i, a] * theta[i, a]
