@@ -2016,9 +2016,10 @@ def hinge_rss_grid(t, y, m, taus, out):
 
 
 @njit(cache=True, error_model="numpy")
-def _grid_rss(start, stop, step, grid, rss, t, y, m, c0, c1, c2, cy0, cy1):
-    """`_hinge_rss_ws` on the grid np.arange(start, stop, step) would give (start + i · step), written into
-    grid and rss (new arrays when they are too short): (grid, rss, grid length).
+def _grid_rss(start, stop, step, grid, rss, t, c0, c1, c2, cy0, cy1, syy, k):
+    """`_hinge_rss_ws` on the grid np.arange(start, stop, step) would give (start + i · step), from the suffix
+    sums of `_hinge_sums`, written into grid and rss (new arrays when they are too short): (grid, rss, grid
+    length).
     """
     g_n = max(int(math.ceil((stop - start) / step)), 0)
     if g_n > grid.shape[0]:
@@ -2026,7 +2027,7 @@ def _grid_rss(start, stop, step, grid, rss, t, y, m, c0, c1, c2, cy0, cy1):
         rss = np.empty(g_n)
     for i in range(g_n):
         grid[i] = start + i * step
-    _hinge_rss_ws(t, y, m, grid, g_n, rss, c0, c1, c2, cy0, cy1)
+    _hinge_eval(t, grid, g_n, rss, c0, c1, c2, cy0, cy1, syy, k)
     return grid, rss, g_n
 
 
@@ -2075,10 +2076,11 @@ def refine_times(t, y, m, times, lo, hi, out):
         ts = t[s0:s1]
         ys = y[s0:s1]
         ws = m[s0:s1]
-        grid, rss, g_n = _grid_rss(a, b + 1e-9, 0.2, grid, rss, ts, ys, ws, c0, c1, c2, cy0, cy1)
+        syy = _hinge_sums(ts, ys, ws, c0, c1, c2, cy0, cy1)     # once for both grids (the same data)
+        grid, rss, g_n = _grid_rss(a, b + 1e-9, 0.2, grid, rss, ts, c0, c1, c2, cy0, cy1, syy, k)
         best = grid[np.argmin(rss[:g_n])]
-        grid, rss, g_n = _grid_rss(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid, rss, ts, ys, ws,
-                                   c0, c1, c2, cy0, cy1)
+        grid, rss, g_n = _grid_rss(max(a, best - 0.2), min(b, best + 0.2) + 1e-9, 0.02, grid, rss, ts,
+                                   c0, c1, c2, cy0, cy1, syy, k)
         j = np.argmin(rss[:g_n])
         best = grid[j]
         if 0 < j < g_n - 1:
@@ -2219,11 +2221,19 @@ def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1):
     """`hinge_rss_sorted` on the first G taus with caller-provided work arrays (c0, c1, c2 of length ≥ n + 1,
     cy0, cy1 of shape ≥ (n + 1, k)): no allocation per call.
     """
-    n, k = y.shape
+    n = y.shape[0]
     if n == 0:
         for g in range(G):
             out[g] = 0.0
         return
+    syy = _hinge_sums(t, y, m, c0, c1, c2, cy0, cy1)
+    _hinge_eval(t, taus, G, out, c0, c1, c2, cy0, cy1, syy, y.shape[1])
+
+
+@njit(cache=True, error_model="numpy")
+def _hinge_sums(t, y, m, c0, c1, c2, cy0, cy1):
+    """The suffix sums of `_hinge_rss_ws` (n ≥ 1 points, t measured from t[0]); returns Σ m y²."""
+    n, k = y.shape
     t0 = t[0]
     # suffix sums: index i holds the sum over points i … n − 1
     c0[n] = 0.0
@@ -2243,6 +2253,14 @@ def _hinge_rss_ws(t, y, m, taus, G, out, c0, c1, c2, cy0, cy1):
             cy0[i, a] = cy0[i + 1, a] + w * y[i, a]
             cy1[i, a] = cy1[i + 1, a] + w * s * y[i, a]
             syy += w * y[i, a] * y[i, a]
+    return syy
+
+
+@njit(cache=True, error_model="numpy")
+def _hinge_eval(t, taus, G, out, c0, c1, c2, cy0, cy1, syy, k):
+    """The residual sums of `_hinge_rss_ws` at the first G taus from the suffix sums of `_hinge_sums`."""
+    n = t.shape[0]
+    t0 = t[0]
     r = 0
     for g in range(G):
         tau = taus[g] - t0

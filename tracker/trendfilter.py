@@ -595,15 +595,17 @@ def _polish(y: np.ndarray, m: np.ndarray, kinks: np.ndarray, order: int, *, time
         times = 0.5 * (first + last) + 1.0
         lo = first - 1.0
         hi = last + 3.0
+        # the observed frames, selected once (contiguous copies, as the kernels take them)
+        to, yo, mo = (np.ascontiguousarray(a[obs], dtype=np.float64) for a in (t, y, m))
         for _ in range(6):
             for _ in range(2):
-                times = _refine_times(t[obs], y[obs], m[obs], times, lo, hi)
+                times = _refine_times(to, yo, mo, times, lo, hi)
             if cost is None:
                 break
-            keep = _prune_linear(t[obs], y[obs], m[obs], times, cost, n)
+            keep = _prune_linear(to, yo, mo, times, cost, n)
             merged = False
             if keep.all():
-                times, lo, hi, merged = _merge_close(t[obs], y[obs], m[obs], times, lo, hi, cost)
+                times, lo, hi, merged = _merge_close(to, yo, mo, times, lo, hi, cost)
                 if not merged:
                     break
             else:
