@@ -22,6 +22,12 @@ with ``D`` the order-th difference operator of shape (n − order, n) applied to
   (D x) off its knots.
 - `fused_lasso_dp`: the exact O(n) dynamic programme for k = 1, order 1 (Johnson 2013).
 
+For k = 3 and order 2 (the tracker's case) the hot loops are also written out with k and the bandwidth (8)
+literal (`_nt_scaling3`, `_assemble3`, `_corrector3`, `_kkt_solve3`, `_max_step3`, `_newton_hessian3`,
+`_band_cholesky8`, `_band_solve8`, `_band_solve_inv8`): the same floating-point operations in the same order as
+the general loops, so the results are bit-identical (the tests compare them kernel by kernel), about twice as
+fast.
+
 The pure-numpy references are in `tracker.trendfilter` (``_band_solve_numpy``) and the tests compare every
 kernel with cvxpy + Clarabel.
 """
