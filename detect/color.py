@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -64,6 +65,10 @@ BRIDGE = 3
 DARK = 0.8
 #: Half-width (px) of the length window of `_length_prior`.
 PRIOR_TOL = 5.0
+#: A hidden end whose axis shows the rod's own colour again past the objects it dives under (read as wall
+#: by the pixel classes: a lighter or shaded stretch) goes to that stretch's end when it is at least
+#: CONTINUE widths long, and 3 samples (on the mixing line from the local wall to the rod's colour, share ≥ 0.5).
+CONTINUE = 0.25
 #: Longest component decomposed, in longest rods (a longer one is clutter and gives no rods).
 EXTENT = 5.0
 #: Columns of the table `detect_rods` returns.
@@ -511,6 +516,21 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     h, w = labels.shape
     runs = []
     fars = []
+    conts = []
+    rodcol = None
+    if lengths is not None and dark is not None and CONTINUE > 0 and m:
+        # the rod's own colour: the median of its axis pixels of its class
+        img, wall = dark
+        fr = np.linspace(0.1, 0.9, 17)
+        ap = q1[:, None, :] + fr[None, :, None] * d[:, None, :]
+        ax = np.clip(np.rint(ap[..., 0]).astype(np.int64), 0, w - 1)
+        ay = np.clip(np.rint(ap[..., 1]).astype(np.int64), 0, h - 1)
+        col = img[ay, ax].astype(np.float64)
+        mine = labels[ay, ax] == lab[:, None]
+        col[~mine] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # rods without a pixel of their class: nan
+            rodcol = np.nanmedian(col, axis=1)
     for end, bit in ((0, 2), (1, 4)):
         e = q1 if end == 0 else q2
         v = -u if end == 0 else u
@@ -579,6 +599,9 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
         far = started & move & own_start & (stop_full < len(ts) - 2) & (far_stop - stop_full >= 3) & \
             (far_stop < len(ts))
         fars.append(np.where(far, ts[np.minimum(far_stop, len(ts) - 1)] - 0.5, 0.0))
+        if rodcol is not None:
+            conts.append(_continuation(pts, xi, yi, lv, lab, u, width, stop, started & move & ~both & (run >= 2),
+                                       rodcol, dark))
     r1, r2 = runs
     total = r1 + r2
     known = np.isfinite(limit) & (limit > 0)
@@ -602,9 +625,67 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     e1 = np.where(use1, f1, e1)
     use2 = (f2 > 0) & (f2 <= room - e1)
     e2 = np.where(use2, f2, e2)
+    if conts:
+        # the rod's colour seen again past the objects: the end goes to where it stops, within the frame's
+        # longest rod
+        c1, c2 = conts
+        top = lengths[-1] + PRIOR_TOL
+        use1 = (c1 > e1) & (ln + c1 + e2 <= np.minimum(top, np.where(known, limit, np.inf)))
+        e1 = np.where(use1, c1, e1)
+        use2 = (c2 > e2) & (ln + e1 + c2 <= np.minimum(top, np.where(known, limit, np.inf)))
+        e2 = np.where(use2, c2, e2)
     if share <= 0:
         e1 = e2 = np.zeros(m)
     return q1 - e1[:, None] * u, q2 + e2[:, None] * u
+
+
+def _continuation(pts: np.ndarray, xi: np.ndarray, yi: np.ndarray, lv: np.ndarray, lab: np.ndarray,
+                  u: np.ndarray, width: np.ndarray, stop: np.ndarray, ok: np.ndarray, rodcol: np.ndarray,
+                  dark: tuple) -> np.ndarray:
+    """Distance (px, 0 = none) from an end to where the rod's own colour, seen again on its axis past the
+    objects it dives under (samples from `stop` on that the pixel classes read as wall or as its class),
+    stops: a run of at least max(3, CONTINUE · w) samples each on the mixing line from the local wall (the
+    mean of two samples w/2 + 3 px to either side) to `rodcol` (share ≥ 0.5, residual ≤ 2 END_RESIDUAL: the
+    stretch is lighter or darker than the rod's visible part; the rod's colour at least 2 END_RESIDUAL from
+    the wall), single missing samples bridged; the end of the run.
+
+    pts (M, T, 2), xi, yi, lv (M, T): the axis samples of the ends, their pixel and class; stop (M,): the
+    first sample past the objects; ok (M,): the ends that may move; rodcol (M, 3): the rods' colours (nan:
+    unknown); dark: (image, wall).
+    """
+    img, _ = dark
+    nt = lv.shape[1]
+    hh, ww = img.shape[:2]
+    t = np.arange(nt)[None, :]
+    nrm = np.column_stack([-u[:, 1], u[:, 0]])
+    off = (0.5 * np.maximum(width, 2.0) + 3.0)[:, None, None] * nrm[:, None, :]
+    sides = []
+    for sgn in (-1.0, 1.0):
+        sp = pts + sgn * off
+        sx = np.clip(np.rint(sp[..., 0]).astype(np.int64), 0, ww - 1)
+        sy = np.clip(np.rint(sp[..., 1]).astype(np.int64), 0, hh - 1)
+        sides.append(img[sy, sx].astype(np.float64))
+    bg = 0.5 * (sides[0] + sides[1])
+    c = img[np.clip(yi, 0, hh - 1), np.clip(xi, 0, ww - 1)].astype(np.float64)
+    line = rodcol[:, None, :] - bg
+    ll = np.maximum(np.sum(line * line, axis=2), 1.0)
+    share = np.sum((c - bg) * line, axis=2) / ll
+    resid = np.linalg.norm(c - bg - share[..., None] * line, axis=2)
+    contrast = np.sqrt(ll)
+    good = (share >= 0.5) & (resid <= 2.0 * END_RESIDUAL) & ((lv == 0) | (lv == lab[:, None])) & \
+        (contrast >= 2.0 * END_RESIDUAL) & np.isfinite(share)
+    good &= t >= stop[:, None]
+    # close single missing samples
+    gap1 = np.zeros_like(good)
+    gap1[:, 1:-1] = good[:, :-2] & good[:, 2:]
+    good = good | gap1
+    # the run of good samples starting at `stop`
+    bad = ~good & (t >= stop[:, None])
+    first_bad = np.where(bad.any(axis=1), np.argmax(bad, axis=1), nt)
+    n = first_bad - stop
+    need = np.maximum(3.0, CONTINUE * np.maximum(width, 2.0))
+    use = ok & (stop < nt) & (n >= need) & (first_bad < nt)
+    return np.where(use, first_bad.astype(np.float64), 0.0)
 
 
 def _close_runs(mask: np.ndarray, gap: int) -> np.ndarray:

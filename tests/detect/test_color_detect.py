@@ -261,3 +261,44 @@ def test_hidden_end_stops_at_a_gap_of_bright_wall():
     xs = _seam_scene((145, 150, 152))
     assert abs(xs[0] - 20.5) < 1.0
     assert 93.0 < xs[1] < 96.0
+
+
+def _shaded_scene(stretch):
+    """Ten free red rods with 80 px silhouettes, and one (silhouette from x = 20.5 at y = 250) that dives under
+    a blue rod (x 61-71) at x = 60.5 and shows again past it over x 72-83 (7 px wide) in the colour `stretch`
+    (BGR), which the pixel classes read as wall; wall from x = 84 on."""
+    import cv2
+
+    img = np.full((300, 500, 3), (152, 150, 145), np.uint8)
+    red = (65, 48, 118)
+    for k in range(10):
+        a = np.radians(-60 + 13 * k)
+        c = np.array([60.0 + 45 * k, 90.0 + 60 * (k % 2)])
+        d = 36.5 * np.array([np.cos(a), np.sin(a)])
+        cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), red, 7, cv2.LINE_AA)
+    cv2.line(img, (24, 250), (70, 250), red, 7, cv2.LINE_AA)
+    img[247:254, 72:84] = stretch
+    cv2.rectangle(img, (61, 200), (71, 295), (126, 97, 40), -1)  # the blue rod
+    det = ColorDetector(default_palette())
+    labels, _ = det.classify(img)
+    assert np.all(labels[248:253, 72:84] == 0)  # the stretch reads as wall
+    t = det(img)
+    k = int(np.argmin(np.abs(t["y1"] - 250) + np.abs(t["y2"] - 250)))
+    return sorted([float(t["x1"][k]), float(t["x2"][k])])
+
+
+def test_hidden_end_goes_on_across_a_shaded_stretch_of_its_rod():
+    """Past the object a rod dives under, its axis shows a stretch of dark grey (90: the rod in the shade of
+    the object), read as wall but on the mixing line from the wall to the rod's colour: the end goes to the
+    stretch's end (84) instead of the middle of the blue rod's run (64, no frame length within reach)."""
+    xs = _shaded_scene((90, 90, 90))
+    assert abs(xs[0] - 20.5) < 1.0
+    assert abs(xs[1] - 84.0) < 1.0
+
+
+def test_hidden_end_does_not_go_on_across_a_light_shadow():
+    """The same with the stretch a light shadow (grey 115, less than half-way from the wall to the rod's
+    colour): the end stays under the blue rod."""
+    xs = _shaded_scene((115, 115, 115))
+    assert abs(xs[0] - 20.5) < 1.0
+    assert 61.0 < xs[1] < 72.0
