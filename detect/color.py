@@ -517,20 +517,7 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     runs = []
     fars = []
     conts = []
-    rodcol = None
-    if lengths is not None and dark is not None and CONTINUE > 0 and m:
-        # the rod's own colour: the median of its axis pixels of its class
-        img, wall = dark
-        fr = np.linspace(0.1, 0.9, 17)
-        ap = q1[:, None, :] + fr[None, :, None] * d[:, None, :]
-        ax = np.clip(np.rint(ap[..., 0]).astype(np.int64), 0, w - 1)
-        ay = np.clip(np.rint(ap[..., 1]).astype(np.int64), 0, h - 1)
-        col = img[ay, ax].astype(np.float64)
-        mine = labels[ay, ax] == lab[:, None]
-        col[~mine] = np.nan
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # rods without a pixel of their class: nan
-            rodcol = np.nanmedian(col, axis=1)
+    cont = lengths is not None and dark is not None and CONTINUE > 0
     for end, bit in ((0, 2), (1, 4)):
         e = q1 if end == 0 else q2
         v = -u if end == 0 else u
@@ -599,9 +586,9 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
         far = started & move & own_start & (stop_full < len(ts) - 2) & (far_stop - stop_full >= 3) & \
             (far_stop < len(ts))
         fars.append(np.where(far, ts[np.minimum(far_stop, len(ts) - 1)] - 0.5, 0.0))
-        if rodcol is not None:
-            conts.append(_continuation(pts, xi, yi, lv, lab, u, width, stop, started & move & ~both & (run >= 2),
-                                       rodcol, dark))
+        if cont:
+            conts.append(_continuation(pts, xi, yi, lv, labels, lab, q1, d, width, stop,
+                                       started & move & ~both & (run >= 2), dark))
     r1, r2 = runs
     total = r1 + r2
     known = np.isfinite(limit) & (limit > 0)
@@ -639,23 +626,40 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     return q1 - e1[:, None] * u, q2 + e2[:, None] * u
 
 
-def _continuation(pts: np.ndarray, xi: np.ndarray, yi: np.ndarray, lv: np.ndarray, lab: np.ndarray,
-                  u: np.ndarray, width: np.ndarray, stop: np.ndarray, ok: np.ndarray, rodcol: np.ndarray,
-                  dark: tuple) -> np.ndarray:
+def _continuation(pts: np.ndarray, xi: np.ndarray, yi: np.ndarray, lv: np.ndarray, labels: np.ndarray,
+                  lab: np.ndarray, q1: np.ndarray, d: np.ndarray, width: np.ndarray, stop: np.ndarray,
+                  ok: np.ndarray, dark: tuple) -> np.ndarray:
     """Distance (px, 0 = none) from an end to where the rod's own colour, seen again on its axis past the
     objects it dives under (samples from `stop` on that the pixel classes read as wall or as its class),
     stops: a run of at least max(3, CONTINUE · w) samples each on the mixing line from the local wall (the
-    mean of two samples w/2 + 3 px to either side) to `rodcol` (share ≥ 0.5, residual ≤ 2 END_RESIDUAL: the
-    stretch is lighter or darker than the rod's visible part; the rod's colour at least 2 END_RESIDUAL from
-    the wall), single missing samples bridged; the end of the run.
+    mean of two samples w/2 + 3 px to either side) to the rod's colour (the median of its axis pixels of its
+    class; share ≥ 0.5, residual ≤ 2 END_RESIDUAL: the stretch is lighter or darker than the rod's visible
+    part; the rod's colour at least 2 END_RESIDUAL from the wall), single missing samples bridged; the end
+    of the run.
 
-    pts (M, T, 2), xi, yi, lv (M, T): the axis samples of the ends, their pixel and class; stop (M,): the
-    first sample past the objects; ok (M,): the ends that may move; rodcol (M, 3): the rods' colours (nan:
-    unknown); dark: (image, wall).
+    pts (M, T, 2), xi, yi, lv (M, T): the axis samples of the ends, their pixel and class; labels (H, W):
+    the pixel classes; lab (M,): the rods' classes; q1, d (M, 2): the rods' first ends and q2 - q1; stop
+    (M,): the first sample past the objects; ok (M,): the ends that may move; dark: (image, wall).
     """
-    img, _ = dark
+    out = np.zeros(len(lab))
     nt = lv.shape[1]
+    rows = np.nonzero(ok & (stop < nt))[0]
+    if not len(rows):
+        return out
+    pts, xi, yi, lv, lab, width, stop = pts[rows], xi[rows], yi[rows], lv[rows], lab[rows], width[rows], stop[rows]
+    d = d[rows]
+    u = d / np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    img, _ = dark
     hh, ww = img.shape[:2]
+    # the rod's own colour: the median of its axis pixels of its class
+    ap = q1[rows][:, None, :] + np.linspace(0.1, 0.9, 17)[None, :, None] * d[:, None, :]
+    ax = np.clip(np.rint(ap[..., 0]).astype(np.int64), 0, ww - 1)
+    ay = np.clip(np.rint(ap[..., 1]).astype(np.int64), 0, hh - 1)
+    col = img[ay, ax].astype(np.float64)
+    col[labels[ay, ax] != lab[:, None]] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rods without a pixel of their class: nan
+        rodcol = np.nanmedian(col, axis=1)
     t = np.arange(nt)[None, :]
     nrm = np.column_stack([-u[:, 1], u[:, 0]])
     off = (0.5 * np.maximum(width, 2.0) + 3.0)[:, None, None] * nrm[:, None, :]
@@ -684,8 +688,9 @@ def _continuation(pts: np.ndarray, xi: np.ndarray, yi: np.ndarray, lv: np.ndarra
     first_bad = np.where(bad.any(axis=1), np.argmax(bad, axis=1), nt)
     n = first_bad - stop
     need = np.maximum(3.0, CONTINUE * np.maximum(width, 2.0))
-    use = ok & (stop < nt) & (n >= need) & (first_bad < nt)
-    return np.where(use, first_bad.astype(np.float64), 0.0)
+    use = (n >= need) & (first_bad < nt)
+    out[rows] = np.where(use, first_bad.astype(np.float64), 0.0)
+    return out
 
 
 def _close_runs(mask: np.ndarray, gap: int) -> np.ndarray:
