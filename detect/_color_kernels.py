@@ -489,18 +489,26 @@ def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
     off = 4 + int(math.ceil(bands.max()))
     n = dx.shape[0]
     total = np.zeros(ncls, np.int64)
+    # the histogram as one flat array, each point's row start (plus `off`) computed once: the increments
+    # in the loop over the points then need one index (about 2 x faster than hist[slot[i], b])
+    flat = hist.reshape(-1)
+    base = np.empty(n, np.int64)
     for i in range(n):
         total[slot[i]] += 1
+        base[i] = slot[i] * nbins + off
     for a in angles:
         nx = -math.sin(a)
         ny = math.cos(a)
         lo = nbins
         hi = -1
         for i in range(n):
-            b = int(dx[i] * nx + dy[i] * ny + rmax) + off
-            hist[slot[i], b] += 1
+            b = int(dx[i] * nx + dy[i] * ny + rmax)
+            flat[base[i] + b] += 1
             lo = min(lo, b)
             hi = max(hi, b)
+        if n > 0:
+            lo += off
+            hi += off
         if full:
             lo = 0
             hi = nbins - 1
@@ -1410,6 +1418,17 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
             if n < 2:
                 continue
             wexp = widths[lbl]
+            # a pair that passes the tests below has every end within dmax of the joint line and a gap of at
+            # most max_gap along it, so its centres lie within max_gap + (la + lb) / 2 along it and 2 dmax
+            # across: pairs farther apart (with 1 px to spare against rounding) are skipped untested
+            dmax = max(wexp, max(1.5, 0.35 * wexp) + 1.25)
+            cen = np.empty((n, 2))
+            lens = np.empty(n)
+            for ii in range(n):
+                a = rows[ii]
+                cen[ii, 0] = 0.5 * (p1[a, 0] + p2[a, 0])
+                cen[ii, 1] = 0.5 * (p1[a, 1] + p2[a, 1])
+                lens[ii] = max(math.hypot(p2[a, 0] - p1[a, 0], p2[a, 1] - p1[a, 1]), 1e-9)
             npair = n * (n - 1) // 2
             pa = np.empty(npair, np.int64)
             pb = np.empty(npair, np.int64)
@@ -1421,6 +1440,11 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
             k = 0
             for ii in range(n):
                 for jj in range(ii + 1, n):
+                    along = max_gap + 0.5 * (lens[ii] + lens[jj]) + 1.0
+                    ex = cen[jj, 0] - cen[ii, 0]
+                    ey = cen[jj, 1] - cen[ii, 1]
+                    if ex * ex + ey * ey > along * along + (2.0 * dmax + 1.0) ** 2:
+                        continue
                     a = rows[ii]
                     b = rows[jj]
                     la = max(math.hypot(p2[a, 0] - p1[a, 0], p2[a, 1] - p1[a, 1]), 1e-9)

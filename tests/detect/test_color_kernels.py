@@ -420,3 +420,40 @@ def test_scan_matches_full_sweep_and_reference():
                   np.zeros(41, np.int64))
     assert got == K._scan_bins(e, e, np.zeros(0, np.int64), bands, angles, 5.0, np.zeros((3, 40), np.int32),
                                np.zeros(41, np.int64), True)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_join_pieces_skips_only_pairs_that_cannot_join(seed):
+    """The distance pre-test of `join_pieces` (centres farther apart than max_gap + (la + lb) / 2 along and
+    2 dmax across cannot join) leaves the result the reference's: collinear pairs with gaps up to 1.3
+    max_gap and lateral offsets up to 4 px, so that many pairs fall on either side of both limits."""
+    rng = np.random.default_rng(seed)
+    labels = np.ones((400, 400), np.uint8)
+    p1, p2, lab = [], [], []
+    for _ in range(40):
+        c = rng.uniform(60, 340, 2)
+        ang = rng.uniform(0, math.pi)
+        u = np.array([math.cos(ang), math.sin(ang)])
+        nrm = np.array([-u[1], u[0]])
+        la, lb = rng.uniform(3, 40, 2)
+        gap = rng.uniform(-5.0, 1.3 * 32.0)
+        off = rng.uniform(-4.0, 4.0) * nrm
+        twist = rng.normal(0, 0.05)
+        v = np.array([math.cos(ang + twist), math.sin(ang + twist)])
+        p1 += [c - la * u, c + gap * u + off]
+        p2 += [c, c + gap * u + off + lb * v]
+        k = int(rng.integers(1, 3))
+        lab += [k, k]
+    p1, p2, lab = np.array(p1), np.array(p2), np.array(lab)
+    npix = rng.uniform(50, 400, len(lab))
+    wrms = rng.uniform(5, 9, len(lab))
+    widths = np.zeros(256)
+    widths[[1, 2]] = 7.0
+    for cover in (0.0, 0.6):
+        args = (labels, widths, 0.0, math.cos(math.radians(8.0)), 32.0, cover)
+        got = K.join_pieces(p1, p2, lab, npix, wrms, *args)
+        ref = R.join_pieces(p1, p2, lab, npix, wrms, *args)
+        assert len(got[0]) == len(ref[0])
+        assert len(got[0]) < len(lab) - 10  # many pairs joined (the test sees both sides of the limits)
+        for g, r in zip(got, ref, strict=True):
+            np.testing.assert_allclose(g, r, atol=1e-9)
