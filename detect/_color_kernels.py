@@ -436,8 +436,11 @@ def _pca(x, y, sel):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c):
-    """The band sweep of `_scan` at one angle whose histogram is rows row0 .. row0 + ncls of `hist`."""
+def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c, tight):
+    """The band sweep of `_scan` at one angle whose histogram is rows row0 .. row0 + ncls of `hist`, over
+    the bands that start in lo - band + 1 .. hi; with `tight` per class only those that hold one of its
+    points (a band without any scores <= 0, and `_scan` sweeps every bin when nothing scores above 0).
+    """
     ncls = bands.shape[0]
     flank = 2
     nbins = hist.shape[1]
@@ -445,31 +448,47 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
         nb = int(math.ceil(bands[c]))
         if nb <= 0 or total[c] <= best:
             continue
-        jlo = max(flank, lo - nb + 1)
-        jhi = min(nbins - nb - flank, hi)
+        row = hist[row0 + c]
+        clo = lo
+        chi = hi
+        if tight:
+            while clo <= chi and row[clo] == 0:
+                clo += 1
+            while chi >= clo and row[chi] == 0:
+                chi -= 1
+            if clo > chi:
+                continue
+        jlo = max(flank, clo - nb + 1)
+        jhi = min(nbins - nb - flank, chi)
         if jlo > jhi:
             continue
-        # cum[q - q0]: the class's points in bins q0 .. q - 1 (there are none below lo, and q0 <= lo)
+        # cum[q - q0]: the class's points in bins q0 .. q - 1 (there are none below clo, and q0 <= clo)
         q0 = jlo - flank
         q1 = jhi + nb + flank
+        acc = 0
         cum[0] = 0
         for q in range(q0, q1):
-            cum[q - q0 + 1] = cum[q - q0] + hist[row0 + c, q]
+            acc += row[q]
+            cum[q - q0 + 1] = acc
+        # `inside` is a count: inside <= best exactly when inside <= floor(best), an integer comparison
+        ibest = math.floor(best)
         for j in range(jlo, jhi + 1):
             k = j - q0
             inside = cum[k + nb] - cum[k]
-            if inside <= best:
+            if inside <= ibest:
                 continue
             side = (cum[k] - cum[k - flank]) + (cum[k + nb + flank] - cum[k + nb])
             sc = inside - FLANK_PENALTY * side
             if sc > best:
                 best = sc
+                ibest = math.floor(best)
                 best_a = a
                 best_r = (j - off) + nb / 2.0 - rmax
                 best_c = c
     for c in range(ncls):
+        row = hist[row0 + c]
         for q in range(lo, hi + 1):
-            hist[row0 + c, q] = 0
+            row[q] = 0
     return best, best_a, best_r, best_c
 
 
@@ -513,7 +532,7 @@ def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
             lo = 0
             hi = nbins - 1
         best, best_a, best_r, best_c = _sweep(hist, 0, lo, hi, bands, total, cum, off, rmax, a,
-                                              best, best_a, best_r, best_c)
+                                              best, best_a, best_r, best_c, not full)
     return best, best_a, best_r, best_c
 
 
