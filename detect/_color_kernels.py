@@ -436,8 +436,11 @@ def _pca(x, y, sel):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c):
-    """The band sweep of `_scan` at one angle whose histogram is rows row0 .. row0 + ncls of `hist`."""
+def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c, tight):
+    """The band sweep of `_scan` at one angle whose histogram is rows row0 .. row0 + ncls of `hist`, over
+    the bands that start in lo - band + 1 .. hi; with `tight` per class only those that hold one of its
+    points (a band without any scores <= 0, and `_scan` sweeps every bin when nothing scores above 0).
+    """
     ncls = bands.shape[0]
     flank = 2
     nbins = hist.shape[1]
@@ -445,31 +448,47 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
         nb = int(math.ceil(bands[c]))
         if nb <= 0 or total[c] <= best:
             continue
-        jlo = max(flank, lo - nb + 1)
-        jhi = min(nbins - nb - flank, hi)
+        row = hist[row0 + c]
+        clo = lo
+        chi = hi
+        if tight:
+            while clo <= chi and row[clo] == 0:
+                clo += 1
+            while chi >= clo and row[chi] == 0:
+                chi -= 1
+            if clo > chi:
+                continue
+        jlo = max(flank, clo - nb + 1)
+        jhi = min(nbins - nb - flank, chi)
         if jlo > jhi:
             continue
-        # cum[q - q0]: the class's points in bins q0 .. q - 1 (there are none below lo, and q0 <= lo)
+        # cum[q - q0]: the class's points in bins q0 .. q - 1 (there are none below clo, and q0 <= clo)
         q0 = jlo - flank
         q1 = jhi + nb + flank
+        acc = 0
         cum[0] = 0
         for q in range(q0, q1):
-            cum[q - q0 + 1] = cum[q - q0] + hist[row0 + c, q]
+            acc += row[q]
+            cum[q - q0 + 1] = acc
+        # `inside` is a count: inside <= best exactly when inside <= floor(best), an integer comparison
+        ibest = math.floor(best)
         for j in range(jlo, jhi + 1):
             k = j - q0
             inside = cum[k + nb] - cum[k]
-            if inside <= best:
+            if inside <= ibest:
                 continue
             side = (cum[k] - cum[k - flank]) + (cum[k + nb + flank] - cum[k + nb])
             sc = inside - FLANK_PENALTY * side
             if sc > best:
                 best = sc
+                ibest = math.floor(best)
                 best_a = a
                 best_r = (j - off) + nb / 2.0 - rmax
                 best_c = c
     for c in range(ncls):
+        row = hist[row0 + c]
         for q in range(lo, hi + 1):
-            hist[row0 + c, q] = 0
+            row[q] = 0
     return best, best_a, best_r, best_c
 
 
@@ -489,23 +508,31 @@ def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
     off = 4 + int(math.ceil(bands.max()))
     n = dx.shape[0]
     total = np.zeros(ncls, np.int64)
+    # the histogram as one flat array, each point's row start (plus `off`) computed once: the increments
+    # in the loop over the points then need one index (about 2 x faster than hist[slot[i], b])
+    flat = hist.reshape(-1)
+    base = np.empty(n, np.int64)
     for i in range(n):
         total[slot[i]] += 1
+        base[i] = slot[i] * nbins + off
     for a in angles:
         nx = -math.sin(a)
         ny = math.cos(a)
         lo = nbins
         hi = -1
         for i in range(n):
-            b = int(dx[i] * nx + dy[i] * ny + rmax) + off
-            hist[slot[i], b] += 1
+            b = int(dx[i] * nx + dy[i] * ny + rmax)
+            flat[base[i] + b] += 1
             lo = min(lo, b)
             hi = max(hi, b)
+        if n > 0:
+            lo += off
+            hi += off
         if full:
             lo = 0
             hi = nbins - 1
         best, best_a, best_r, best_c = _sweep(hist, 0, lo, hi, bands, total, cum, off, rmax, a,
-                                              best, best_a, best_r, best_c)
+                                              best, best_a, best_r, best_c, not full)
     return best, best_a, best_r, best_c
 
 
@@ -1410,6 +1437,17 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
             if n < 2:
                 continue
             wexp = widths[lbl]
+            # a pair that passes the tests below has every end within dmax of the joint line and a gap of at
+            # most max_gap along it, so its centres lie within max_gap + (la + lb) / 2 along it and 2 dmax
+            # across: pairs farther apart (with 1 px to spare against rounding) are skipped untested
+            dmax = max(wexp, max(1.5, 0.35 * wexp) + 1.25)
+            cen = np.empty((n, 2))
+            lens = np.empty(n)
+            for ii in range(n):
+                a = rows[ii]
+                cen[ii, 0] = 0.5 * (p1[a, 0] + p2[a, 0])
+                cen[ii, 1] = 0.5 * (p1[a, 1] + p2[a, 1])
+                lens[ii] = max(math.hypot(p2[a, 0] - p1[a, 0], p2[a, 1] - p1[a, 1]), 1e-9)
             npair = n * (n - 1) // 2
             pa = np.empty(npair, np.int64)
             pb = np.empty(npair, np.int64)
@@ -1421,6 +1459,11 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
             k = 0
             for ii in range(n):
                 for jj in range(ii + 1, n):
+                    along = max_gap + 0.5 * (lens[ii] + lens[jj]) + 1.0
+                    ex = cen[jj, 0] - cen[ii, 0]
+                    ey = cen[jj, 1] - cen[ii, 1]
+                    if ex * ex + ey * ey > along * along + (2.0 * dmax + 1.0) ** 2:
+                        continue
                     a = rows[ii]
                     b = rows[jj]
                     la = max(math.hypot(p2[a, 0] - p1[a, 0], p2[a, 1] - p1[a, 1]), 1e-9)
