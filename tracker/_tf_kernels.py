@@ -1442,6 +1442,33 @@ def _restricted_objective(order_h, nn, nk, h0, h1, bb, cc, lwk, theta, v):
     return g
 
 
+@njit(cache=True, inline="always")
+def _add_diag3(ub, r, ff, p00, p01, p02, p11, p12, p22):
+    """Add ff · P to the diagonal 3 × 3 block of rows r … r + 2 of the upper band `ub` (P symmetric)."""
+    ub[r, 0] += ff * p00
+    ub[r, 1] += ff * p01
+    ub[r, 2] += ff * p02
+    ub[r + 1, 0] += ff * p11
+    ub[r + 1, 1] += ff * p12
+    ub[r + 2, 0] += ff * p22
+
+
+@njit(cache=True, inline="always")
+def _add_off3(ub, r, c, ff, p00, p01, p02, p11, p12, p22):
+    """Add ff · P to the off-diagonal 3 × 3 block of rows r … r + 2 and columns r + c … r + c + 2 of the
+    upper band `ub` (P symmetric; band column of entry (i, j) is j − i).
+    """
+    ub[r, c] += ff * p00
+    ub[r, c + 1] += ff * p01
+    ub[r, c + 2] += ff * p02
+    ub[r + 1, c - 1] += ff * p01
+    ub[r + 1, c] += ff * p11
+    ub[r + 1, c + 1] += ff * p12
+    ub[r + 2, c - 2] += ff * p02
+    ub[r + 2, c - 1] += ff * p12
+    ub[r + 2, c] += ff * p22
+
+
 @njit(cache=True, error_model="numpy")
 def _newton_hessian3(nk, cc, lwk, v, nvs, grad, ub):
     """The penalty's part of `_newton_restricted`'s gradient and Hessian for k = 3, order 2 (w = 3), written
@@ -1472,63 +1499,13 @@ def _newton_hessian3(nk, cc, lwk, v, nvs, grad, ub):
         p11 = -v1 * v1 / n2 + 1.0
         p12 = -v1 * v2 / n2
         p22 = -v2 * v2 / n2 + 1.0
-        ff = c0 * c0 * f
         r = 3 * q
-        ub[r, 0] += ff * p00
-        ub[r, 1] += ff * p01
-        ub[r, 2] += ff * p02
-        ub[r + 1, 0] += ff * p11
-        ub[r + 1, 1] += ff * p12
-        ub[r + 2, 0] += ff * p22
-        ff = c0 * c1 * f
-        r = 3 * q
-        ub[r, 3] += ff * p00
-        ub[r, 4] += ff * p01
-        ub[r, 5] += ff * p02
-        ub[r + 1, 2] += ff * p01
-        ub[r + 1, 3] += ff * p11
-        ub[r + 1, 4] += ff * p12
-        ub[r + 2, 1] += ff * p02
-        ub[r + 2, 2] += ff * p12
-        ub[r + 2, 3] += ff * p22
-        ff = c0 * c2 * f
-        r = 3 * q
-        ub[r, 6] += ff * p00
-        ub[r, 7] += ff * p01
-        ub[r, 8] += ff * p02
-        ub[r + 1, 5] += ff * p01
-        ub[r + 1, 6] += ff * p11
-        ub[r + 1, 7] += ff * p12
-        ub[r + 2, 4] += ff * p02
-        ub[r + 2, 5] += ff * p12
-        ub[r + 2, 6] += ff * p22
-        ff = c1 * c1 * f
-        r = 3 * q + 3
-        ub[r, 0] += ff * p00
-        ub[r, 1] += ff * p01
-        ub[r, 2] += ff * p02
-        ub[r + 1, 0] += ff * p11
-        ub[r + 1, 1] += ff * p12
-        ub[r + 2, 0] += ff * p22
-        ff = c1 * c2 * f
-        r = 3 * q + 3
-        ub[r, 3] += ff * p00
-        ub[r, 4] += ff * p01
-        ub[r, 5] += ff * p02
-        ub[r + 1, 2] += ff * p01
-        ub[r + 1, 3] += ff * p11
-        ub[r + 1, 4] += ff * p12
-        ub[r + 2, 1] += ff * p02
-        ub[r + 2, 2] += ff * p12
-        ub[r + 2, 3] += ff * p22
-        ff = c2 * c2 * f
-        r = 3 * q + 6
-        ub[r, 0] += ff * p00
-        ub[r, 1] += ff * p01
-        ub[r, 2] += ff * p02
-        ub[r + 1, 0] += ff * p11
-        ub[r + 1, 1] += ff * p12
-        ub[r + 2, 0] += ff * p22
+        _add_diag3(ub, r, c0 * c0 * f, p00, p01, p02, p11, p12, p22)
+        _add_off3(ub, r, 3, c0 * c1 * f, p00, p01, p02, p11, p12, p22)
+        _add_off3(ub, r, 6, c0 * c2 * f, p00, p01, p02, p11, p12, p22)
+        _add_diag3(ub, r + 3, c1 * c1 * f, p00, p01, p02, p11, p12, p22)
+        _add_off3(ub, r + 3, 3, c1 * c2 * f, p00, p01, p02, p11, p12, p22)
+        _add_diag3(ub, r + 6, c2 * c2 * f, p00, p01, p02, p11, p12, p22)
 
 
 @njit(cache=True, error_model="numpy")
