@@ -690,6 +690,33 @@ def _nt_scaling3(s0, s1, z0, z1, beta, wb, vv, lam, h00, h01, ib2s, cs, cz):
         h01[j, 2] = -ib2 * 2.0 * w0 * w3
 
 
+@njit(cache=True, inline="always")
+def _add_diag3(ub, r, ff, p00, p01, p02, p11, p12, p22):
+    """Add ff · P to the diagonal 3 × 3 block of rows r … r + 2 of the upper band `ub` (P symmetric)."""
+    ub[r, 0] += ff * p00
+    ub[r, 1] += ff * p01
+    ub[r, 2] += ff * p02
+    ub[r + 1, 0] += ff * p11
+    ub[r + 1, 1] += ff * p12
+    ub[r + 2, 0] += ff * p22
+
+
+@njit(cache=True, inline="always")
+def _add_off3(ub, r, c, ff, p00, p01, p02, p10, p11, p12, p20, p21, p22):
+    """Add ff · P to the off-diagonal 3 × 3 block of rows r … r + 2 and columns r + c … r + c + 2 of the
+    upper band `ub` (band column of entry (i, j) is j − i).
+    """
+    ub[r, c] += ff * p00
+    ub[r, c + 1] += ff * p01
+    ub[r, c + 2] += ff * p02
+    ub[r + 1, c - 1] += ff * p10
+    ub[r + 1, c] += ff * p11
+    ub[r + 1, c + 1] += ff * p12
+    ub[r + 2, c - 2] += ff * p20
+    ub[r + 2, c - 1] += ff * p21
+    ub[r + 2, c] += ff * p22
+
+
 @njit(cache=True, error_model="numpy")
 def _assemble3(ab, cc, wb, ib2s):
     """Add Σ_q C_qᵀ S_q C_q to the band `ab` for k = 3, order 2 (w = 3), written out: each entry receives the
@@ -715,63 +742,13 @@ def _assemble3(ab, cc, wb, ib2s):
         c0 = cc[j, 0]
         c1 = cc[j, 1]
         c2 = cc[j, 2]
-        f = c0 * c0
         r = 3 * j
-        ab[r, 0] += f * m00
-        ab[r, 1] += f * m01
-        ab[r, 2] += f * m02
-        ab[r + 1, 0] += f * m11
-        ab[r + 1, 1] += f * m12
-        ab[r + 2, 0] += f * m22
-        f = c0 * c1
-        r = 3 * j
-        ab[r, 3] += f * m00
-        ab[r, 4] += f * m01
-        ab[r, 5] += f * m02
-        ab[r + 1, 2] += f * m10
-        ab[r + 1, 3] += f * m11
-        ab[r + 1, 4] += f * m12
-        ab[r + 2, 1] += f * m20
-        ab[r + 2, 2] += f * m21
-        ab[r + 2, 3] += f * m22
-        f = c0 * c2
-        r = 3 * j
-        ab[r, 6] += f * m00
-        ab[r, 7] += f * m01
-        ab[r, 8] += f * m02
-        ab[r + 1, 5] += f * m10
-        ab[r + 1, 6] += f * m11
-        ab[r + 1, 7] += f * m12
-        ab[r + 2, 4] += f * m20
-        ab[r + 2, 5] += f * m21
-        ab[r + 2, 6] += f * m22
-        f = c1 * c1
-        r = 3 * j + 3
-        ab[r, 0] += f * m00
-        ab[r, 1] += f * m01
-        ab[r, 2] += f * m02
-        ab[r + 1, 0] += f * m11
-        ab[r + 1, 1] += f * m12
-        ab[r + 2, 0] += f * m22
-        f = c1 * c2
-        r = 3 * j + 3
-        ab[r, 3] += f * m00
-        ab[r, 4] += f * m01
-        ab[r, 5] += f * m02
-        ab[r + 1, 2] += f * m10
-        ab[r + 1, 3] += f * m11
-        ab[r + 1, 4] += f * m12
-        ab[r + 2, 1] += f * m20
-        ab[r + 2, 2] += f * m21
-        ab[r + 2, 3] += f * m22
-        f = c2 * c2
-        r = 3 * j + 6
-        ab[r, 0] += f * m00
-        ab[r, 1] += f * m01
-        ab[r, 2] += f * m02
-        ab[r + 1, 0] += f * m11
-        ab[r + 1, 1] += f * m12
-        ab[r + 2, 0] += f * m22
+        _add_diag3(ab, r, c0 * c0, m00, m01, m02, m11, m12, m22)
+        _add_off3(ab, r, 3, c0 * c1, m00, m01, m02, m10, m11, m12, m20, m21, m22)
+        _add_off3(ab, r, 6, c0 * c2, m00, m01, m02, m10, m11, m12, m20, m21, m22)
+        _add_diag3(ab, r + 3, c1 * c1, m00, m01, m02, m11, m12, m22)
+        _add_off3(ab, r + 3, 3, c1 * c2, m00, m01, m02, m10, m11, m12, m20, m21, m22)
+        _add_diag3(ab, r + 6, c2 * c2, m00, m01, m02, m11, m12, m22)
 
 
 @njit(cache=True, error_model="numpy")
@@ -1442,33 +1419,6 @@ def _restricted_objective(order_h, nn, nk, h0, h1, bb, cc, lwk, theta, v):
     return g
 
 
-@njit(cache=True, inline="always")
-def _add_diag3(ub, r, ff, p00, p01, p02, p11, p12, p22):
-    """Add ff · P to the diagonal 3 × 3 block of rows r … r + 2 of the upper band `ub` (P symmetric)."""
-    ub[r, 0] += ff * p00
-    ub[r, 1] += ff * p01
-    ub[r, 2] += ff * p02
-    ub[r + 1, 0] += ff * p11
-    ub[r + 1, 1] += ff * p12
-    ub[r + 2, 0] += ff * p22
-
-
-@njit(cache=True, inline="always")
-def _add_off3(ub, r, c, ff, p00, p01, p02, p11, p12, p22):
-    """Add ff · P to the off-diagonal 3 × 3 block of rows r … r + 2 and columns r + c … r + c + 2 of the
-    upper band `ub` (P symmetric; band column of entry (i, j) is j − i).
-    """
-    ub[r, c] += ff * p00
-    ub[r, c + 1] += ff * p01
-    ub[r, c + 2] += ff * p02
-    ub[r + 1, c - 1] += ff * p01
-    ub[r + 1, c] += ff * p11
-    ub[r + 1, c + 1] += ff * p12
-    ub[r + 2, c - 2] += ff * p02
-    ub[r + 2, c - 1] += ff * p12
-    ub[r + 2, c] += ff * p22
-
-
 @njit(cache=True, error_model="numpy")
 def _newton_hessian3(nk, cc, lwk, v, nvs, grad, ub):
     """The penalty's part of `_newton_restricted`'s gradient and Hessian for k = 3, order 2 (w = 3), written
@@ -1501,10 +1451,10 @@ def _newton_hessian3(nk, cc, lwk, v, nvs, grad, ub):
         p22 = -v2 * v2 / n2 + 1.0
         r = 3 * q
         _add_diag3(ub, r, c0 * c0 * f, p00, p01, p02, p11, p12, p22)
-        _add_off3(ub, r, 3, c0 * c1 * f, p00, p01, p02, p11, p12, p22)
-        _add_off3(ub, r, 6, c0 * c2 * f, p00, p01, p02, p11, p12, p22)
+        _add_off3(ub, r, 3, c0 * c1 * f, p00, p01, p02, p01, p11, p12, p02, p12, p22)
+        _add_off3(ub, r, 6, c0 * c2 * f, p00, p01, p02, p01, p11, p12, p02, p12, p22)
         _add_diag3(ub, r + 3, c1 * c1 * f, p00, p01, p02, p11, p12, p22)
-        _add_off3(ub, r + 3, 3, c1 * c2 * f, p00, p01, p02, p11, p12, p22)
+        _add_off3(ub, r + 3, 3, c1 * c2 * f, p00, p01, p02, p01, p11, p12, p02, p12, p22)
         _add_diag3(ub, r + 6, c2 * c2 * f, p00, p01, p02, p11, p12, p22)
 
 
