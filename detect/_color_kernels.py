@@ -1466,8 +1466,8 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
                         continue
                     a = rows[ii]
                     b = rows[jj]
-                    la = max(math.hypot(p2[a, 0] - p1[a, 0], p2[a, 1] - p1[a, 1]), 1e-9)
-                    lb = max(math.hypot(p2[b, 0] - p1[b, 0], p2[b, 1] - p1[b, 1]), 1e-9)
+                    la = lens[ii]
+                    lb = lens[jj]
                     # the joint line: principal axis of the four ends, each piece weighted by its length
                     wa = la / (la + lb)
                     wb = lb / (la + lb)

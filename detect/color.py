@@ -653,10 +653,9 @@ def _continuation(pts: np.ndarray, xi: np.ndarray, yi: np.ndarray, lv: np.ndarra
     hh, ww = img.shape[:2]
     # the rod's own colour: the median of its axis pixels of its class
     ap = q1[rows][:, None, :] + np.linspace(0.1, 0.9, 17)[None, :, None] * d[:, None, :]
-    ax = np.clip(np.rint(ap[..., 0]).astype(np.int64), 0, ww - 1)
-    ay = np.clip(np.rint(ap[..., 1]).astype(np.int64), 0, hh - 1)
-    col = img[ay, ax].astype(np.float64)
-    col[labels[ay, ax] != lab[:, None]] = np.nan
+    at = _nearest(ap, img.shape)
+    col = img[at].astype(np.float64)
+    col[labels[at] != lab[:, None]] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # rods without a pixel of their class: nan
         rodcol = np.nanmedian(col, axis=1)
@@ -665,10 +664,7 @@ def _continuation(pts: np.ndarray, xi: np.ndarray, yi: np.ndarray, lv: np.ndarra
     off = (0.5 * np.maximum(width, 2.0) + 3.0)[:, None, None] * nrm[:, None, :]
     sides = []
     for sgn in (-1.0, 1.0):
-        sp = pts + sgn * off
-        sx = np.clip(np.rint(sp[..., 0]).astype(np.int64), 0, ww - 1)
-        sy = np.clip(np.rint(sp[..., 1]).astype(np.int64), 0, hh - 1)
-        sides.append(img[sy, sx].astype(np.float64))
+        sides.append(img[_nearest(pts + sgn * off, img.shape)].astype(np.float64))
     bg = 0.5 * (sides[0] + sides[1])
     c = img[np.clip(yi, 0, hh - 1), np.clip(xi, 0, ww - 1)].astype(np.float64)
     line = rodcol[:, None, :] - bg
@@ -691,6 +687,12 @@ def _continuation(pts: np.ndarray, xi: np.ndarray, yi: np.ndarray, lv: np.ndarra
     use = (n >= need) & (first_bad < nt)
     out[rows] = np.where(use, first_bad.astype(np.float64), 0.0)
     return out
+
+
+def _nearest(p: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (rows, columns) of the pixels nearest to the points `p` (..., 2) px, within an image of `shape`."""
+    return (np.clip(np.rint(p[..., 1]).astype(np.int64), 0, shape[0] - 1),
+            np.clip(np.rint(p[..., 0]).astype(np.int64), 0, shape[1] - 1))
 
 
 def _close_runs(mask: np.ndarray, gap: int) -> np.ndarray:

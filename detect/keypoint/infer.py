@@ -106,14 +106,6 @@ def _get_engine(model: str | os.PathLike | KeypointModel | None, device: torch.d
     return _engine((path, os.path.getmtime(path), str(device)))
 
 
-@functools.lru_cache(maxsize=8)
-def _color_detector(palette_json: str) -> object:
-    """The colour detector of a palette (its pixel classifier; built once per palette)."""
-    from detect.color import ColorDetector
-
-    return ColorDetector(Palette.from_dict(json.loads(palette_json)))
-
-
 def _check_colours(rods: dict[str, np.ndarray], labels: np.ndarray, to_pal: np.ndarray, palette: Palette,
                    wanted: list[int]) -> dict[str, np.ndarray]:
     """`detect.keypoint.refine.check_classes` on decoded rods: a rod takes the class its pixels say; it is
@@ -237,8 +229,11 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
     km = engine.model
     wanted, to_pal = _class_map(km, palette, include_untracked)
     main_group = np.asarray(km.net.groups) == 0
-    colours = _color_detector(json.dumps(palette.to_dict(), sort_keys=True)) if color_check and palette.tracked \
-        else None
+    colours = None
+    if color_check and palette.tracked:
+        from detect.color import _cached_detector  # the colour detector's pixel classifier, built once
+
+        colours = _cached_detector(json.dumps(palette.to_dict(), sort_keys=True), "{}")
     pending: list[tuple[int, np.ndarray]] = []
     results: dict[int, Table] = {}
 

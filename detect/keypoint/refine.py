@@ -197,6 +197,10 @@ def refine_axis(image: np.ndarray, p1: np.ndarray, p2: np.ndarray, width: np.nda
     return p1, p2, moved
 
 
+#: Label of `_labels_at` outside the image.
+OUTSIDE = 255
+
+
 def _labels_at(labels: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Labels (uint8) of the pixels nearest to (x, y) px; 255 outside the image (and at NaN)."""
     h, w = labels.shape
@@ -206,9 +210,6 @@ def _labels_at(labels: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     v = labels[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
     return np.where(inside, v, OUTSIDE).astype(np.uint8)
 
-
-#: Label of `_labels_at` outside the image.
-OUTSIDE = 255
 
 
 def label_shares(labels: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, samples: int = 15, lo: float = 0.2,
