@@ -1085,13 +1085,11 @@ def pdip_general(h0, h1, order_h, bb, c0, cc, lw, theta, reltol, maxiter):
         # ---- corrector: rs = λ ⦸ (−λ∘λ − (W⁻¹ds_a)∘(W dz_a) + σ μ e)
         if k == 3:
             _corrector3(vv, dsa, dza, beta, lam, g, rs, sigma, mu)
-        else:
-            _corrector(vv, dsa, dza, beta, lam, g, rs, sigma, mu)
-        if k == 3:
             _kkt_solve3(cc, ab, bw, dinv, beta, vv, wb, h00, h01, ib2s, rx, rt, rp, rs, g, tmpn, tmpp, rhs,
                         dxc, dtc, dsc, dzc)
             alpha = min(1.0, 0.99 * _max_step3(s0, s1, cs, dsc, z0, z1, cz, dzc))
         else:
+            _corrector(vv, dsa, dza, beta, lam, g, rs, sigma, mu)
             _kkt_solve(cc, k, ab, bw, dinv, beta, vv, wb, h00, h01, rx, rt, rp, rs, g, q, tmpn, tmpp, rhs,
                        dxc, dtc, dsc, dzc)
             alpha = min(1.0, 0.99 * min(_max_step(s0, s1, dsc), _max_step(z0, z1, dzc)))
@@ -1504,7 +1502,7 @@ def _newton_restricted(order_h, nn, nk, h0, h1, bb, c0, cc, lwk, theta, tol, max
             _newton_hessian3(nk, cc, lwk, v, nvs, grad, ub)
         else:
             for q in range(nk):
-                nv = _unorm(v, q)
+                nv = nvs[q]
                 f = lwk[q] / nv
                 for i in range(w):
                     for a in range(k):
