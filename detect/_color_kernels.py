@@ -174,22 +174,15 @@ def gather_components(ids, n, labels, min_area):
         x0, y0, x1, y1: the component's pixel bounding box (inclusive).
     """
     h, w = ids.shape
-    # one pass over the frame lists the foreground pixels in raster order; the rest works on that list
-    px = np.empty(h * w, np.int32)
-    py = np.empty(h * w, np.int32)
-    pid = np.empty(h * w, np.int32)
+    # two passes over the frame, no frame-sized scratch: the first counts each component's pixels and ranks
+    # the components by their first pixel, the second writes the pixel lists (in raster order)
     count = np.zeros(n, np.int64)
     rank = np.full(n, -1, np.int64)
     nseen = 0
-    npix = 0
     for y in range(h):
         for x in range(w):
             i = ids[y, x]
             if i > 0:
-                px[npix] = x
-                py[npix] = y
-                pid[npix] = i
-                npix += 1
                 if rank[i] < 0:
                     rank[i] = nseen
                     nseen += 1
@@ -222,23 +215,25 @@ def gather_components(ids, n, labels, min_area):
     boxes[:, 1] = h
     boxes[:, 2] = -1
     boxes[:, 3] = -1
-    for j in range(npix):
-        f = final[pid[j]]
-        if f >= 0:
-            x = px[j]
-            y = py[j]
-            p = pos[f]
-            xs[p] = x
-            ys[p] = y
-            pos[f] = p + 1
-            comp_label[f] = labels[y, x]
-            if x < boxes[f, 0]:
-                boxes[f, 0] = x
-            if x > boxes[f, 2]:
-                boxes[f, 2] = x
-            if y < boxes[f, 1]:
-                boxes[f, 1] = y
-            boxes[f, 3] = y
+    for y in range(h):
+        for x in range(w):
+            i = ids[y, x]
+            if i <= 0:
+                continue
+            f = final[i]
+            if f >= 0:
+                p = pos[f]
+                xs[p] = x
+                ys[p] = y
+                pos[f] = p + 1
+                comp_label[f] = labels[y, x]
+                if x < boxes[f, 0]:
+                    boxes[f, 0] = x
+                if x > boxes[f, 2]:
+                    boxes[f, 2] = x
+                if y < boxes[f, 1]:
+                    boxes[f, 1] = y
+                boxes[f, 3] = y
     return comp_label, start, xs, ys, comp_id, boxes
 
 
@@ -1583,3 +1578,203 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
             break
     keep = np.nonzero(alive)[0]
     return p1[keep], p2[keep], lab[keep], npix[keep], wrms[keep]
+
+
+# --------------------------------------------------------------------------------------------------------
+# hidden ends (`detect.color._extend_hidden`)
+# --------------------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True, inline="always")
+def _npmax(a, b):
+    """``np.maximum(a, b)`` of two floats (nan when either is)."""
+    if a != a or b != b:
+        return a + b
+    return a if a >= b else b
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pixel(v, n):
+    """The pixel index nearest to the coordinate `v` (round half to even, as ``np.rint``), within 0 .. n - 1."""
+    return min(max(int(np.rint(v)), 0), n - 1)
+
+
+@njit(cache=True, nogil=True)
+def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin, chain, dark, bright_min,
+                bridge, cont, cont_min, resid_max, runs, fars, conts):
+    """The axis samples past one end of every rod, as `detect.color._extend_hidden` reads them (the numpy
+    version: `detect._color_reference.hidden_ends`, the same operations in the same order).
+
+    e, v (M, 2): the ends and the unit directions out of the rod at them; u (M, 2): q2 - q1 normalised;
+    q1, d (M, 2): the rods' first ends and q2 - q1; lab (M,) int64 classes; reach (M,): how far (px) an
+    occluder may start; width (M,) px; move0 (M,) bool: the ends that may move (not refined as free);
+    labels (H, W) uint8; image (H, W, 3) uint8 (read with `dark` or `cont`); ts (T,): the sample
+    distances; lin (17,): the positions (share of d) where the rod's colour is read; chain: runs across
+    touching objects and seams of up to `bridge` px (`_close_runs`); dark: seams brighter than `bright_min`
+    (the sum of B, G, R) are wall and end a run; cont: the rod's colour past the objects
+    (`detect.color._continuation`; its run at least max(3, cont_min · w) samples, residual ≤ resid_max).
+
+    Fills runs (M,) (the occluder's run, px, 0 where the end does not move), fars (M,) (distance to the end
+    of a piece of the rod's class past the objects, 0 = none) and conts (M,) (the continuation's end, a
+    sample index, 0 = none).
+    """
+    m = e.shape[0]
+    nt = ts.shape[0]
+    h, w = labels.shape
+    xi = np.empty(nt, np.int64)
+    yi = np.empty(nt, np.int64)
+    lv = np.empty(nt, np.int64)
+    occ = np.empty(nt, np.bool_)
+    other = np.empty(nt, np.bool_)
+    closed = np.empty(nt, np.bool_)
+    wall_px = np.empty(nt, np.bool_)
+    gap = np.empty(nt, np.bool_)
+    prev = np.empty(nt, np.int64)
+    good = np.empty(nt, np.bool_)
+    vals = np.empty((lin.shape[0], 3))
+    rodcol = np.empty(3)
+    for i in range(m):
+        li = lab[i]
+        for j in range(nt):
+            px = int(np.rint(e[i, 0] + ts[j] * v[i, 0]))
+            py = int(np.rint(e[i, 1] + ts[j] * v[i, 1]))
+            xi[j] = px
+            yi[j] = py
+            c = 0
+            if px >= 0 and py >= 0 and px < w and py < h:
+                c = labels[py, px]
+            lv[j] = c
+            other[j] = c != 0 and c != li
+            occ[j] = other[j] and ts[j] <= reach[i]
+        first = 0
+        while first < nt and not occ[first]:
+            first += 1
+        if first == nt:
+            first = 0
+        started = occ[first] and first <= 1
+        if chain:
+            # _close_runs(other, bridge)
+            last = -1
+            for j in range(nt):
+                if other[j]:
+                    last = j
+                prev[j] = last
+            nxt = nt
+            for j in range(nt - 1, -1, -1):
+                if other[j]:
+                    nxt = j
+                closed[j] = other[j] or (prev[j] >= 0 and nxt < nt and nxt - prev[j] - 1 <= bridge)
+            for j in range(nt):
+                wall_px[j] = False
+                if dark and move0[i] and lv[j] == 0 and (closed[j] or (j < first and first <= 1 + bridge)):
+                    yy = min(max(yi[j], 0), h - 1)
+                    xx = min(max(xi[j], 0), w - 1)
+                    bright = np.int32(image[yy, xx, 0]) + np.int32(image[yy, xx, 1]) + np.int32(image[yy, xx, 2])
+                    wall_px[j] = bright > bright_min
+                gap[j] = not (closed[j] and not wall_px[j])
+            lead = 0
+            for j in range(first + 1):
+                if wall_px[j]:
+                    lead += 1
+            started = occ[first] and (first <= 1 or (first <= 1 + bridge and lead == 0))
+        else:
+            for j in range(nt):
+                gap[j] = not occ[j]
+        stop = nt
+        for j in range(first, nt):
+            if gap[j]:
+                stop = j
+                break
+        run = float(stop - first) if started else 0.0
+        # a rod that lies on the other object has it on both sides of its last pixels
+        occluder = lv[first]
+        nx = -u[i, 1]
+        ny = u[i, 0]
+        ix = e[i, 0] - 1.5 * v[i, 0]
+        iy = e[i, 1] - 1.5 * v[i, 1]
+        hw = 0.5 * _npmax(width[i], 2.0) + 2.0
+        both = True
+        for side in (-1.0, 1.0):
+            s = side * hw
+            px = int(np.rint(ix + s * nx))
+            py = int(np.rint(iy + s * ny))
+            ok = px >= 0 and py >= 0 and px < w and py < h
+            both = both and ok and labels[min(max(py, 0), h - 1), min(max(px, 0), w - 1)] == occluder
+        move = move0[i] and not both
+        runs[i] = run if (move and run >= 2) else 0.0
+        # a piece of the rod's class past the objects
+        stop_full = nt
+        for j in range(first, nt):
+            if not other[j]:
+                stop_full = j
+                break
+        own_start = lv[min(stop_full, nt - 1)] == li or lv[min(stop_full + 1, nt - 1)] == li
+        far_stop = nt
+        for j in range(stop_full + 1, nt):
+            if lv[j] != li:
+                far_stop = j
+                break
+        far = started and move and own_start and stop_full < nt - 2 and far_stop - stop_full >= 3 and \
+            far_stop < nt
+        fars[i] = ts[min(far_stop, nt - 1)] - 0.5 if far else 0.0
+        conts[i] = 0.0
+        if not (cont and started and move and run >= 2 and stop < nt):
+            continue
+        # the rod's colour: the median of its axis pixels of its class
+        k = 0
+        for q in range(lin.shape[0]):
+            yy = _pixel(q1[i, 1] + lin[q] * d[i, 1], h)
+            xx = _pixel(q1[i, 0] + lin[q] * d[i, 0], w)
+            if labels[yy, xx] == li:
+                for ch in range(3):
+                    vals[k, ch] = image[yy, xx, ch]
+                k += 1
+        if k == 0:
+            continue
+        for ch in range(3):
+            col = np.sort(vals[:k, ch])
+            rodcol[ch] = col[k // 2] if k % 2 == 1 else (col[k // 2 - 1] + col[k // 2]) / 2.0
+        off = 0.5 * _npmax(width[i], 2.0) + 3.0
+        offx = off * nx
+        offy = off * ny
+        for j in range(nt):
+            good[j] = False
+            if j < stop or not (lv[j] == 0 or lv[j] == li):
+                continue
+            px_ = e[i, 0] + ts[j] * v[i, 0]
+            py_ = e[i, 1] + ts[j] * v[i, 1]
+            ya = _pixel(py_ + -1.0 * offy, h)
+            xa = _pixel(px_ + -1.0 * offx, w)
+            yb = _pixel(py_ + 1.0 * offy, h)
+            xb = _pixel(px_ + 1.0 * offx, w)
+            yc = min(max(yi[j], 0), h - 1)
+            xc = min(max(xi[j], 0), w - 1)
+            ll = 0.0
+            dot = 0.0
+            for ch in range(3):
+                bg = 0.5 * (float(image[ya, xa, ch]) + float(image[yb, xb, ch]))
+                line = rodcol[ch] - bg
+                ll += line * line
+            ll = _npmax(ll, 1.0)
+            for ch in range(3):
+                bg = 0.5 * (float(image[ya, xa, ch]) + float(image[yb, xb, ch]))
+                line = rodcol[ch] - bg
+                dot += (float(image[yc, xc, ch]) - bg) * line
+            share = dot / ll
+            rr = 0.0
+            for ch in range(3):
+                bg = 0.5 * (float(image[ya, xa, ch]) + float(image[yb, xb, ch]))
+                line = rodcol[ch] - bg
+                r = float(image[yc, xc, ch]) - bg - share * line
+                rr += r * r
+            resid = math.sqrt(rr)
+            good[j] = share >= 0.5 and resid <= resid_max and math.sqrt(ll) >= resid_max and \
+                math.isfinite(share)
+        # single missing samples closed; the run of good samples from `stop`
+        first_bad = nt
+        for j in range(stop, nt):
+            g = good[j] or (j >= 1 and j <= nt - 2 and good[j - 1] and good[j + 1])
+            if not g:
+                first_bad = j
+                break
+        need = _npmax(3.0, cont_min * _npmax(width[i], 2.0))
+        if first_bad - stop >= need and first_bad < nt:
+            conts[i] = float(first_bad)

@@ -7,6 +7,7 @@ Sums that decide a pixel's membership are taken left to right (``np.cumsum``) as
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from scipy import ndimage
@@ -684,3 +685,159 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
         if not merged:
             break
     return p1[alive], p2[alive], lab[alive], npix[alive], wrms[alive]
+
+
+# --------------------------------------------------------------------------------------------------------
+# hidden ends (`detect.color._extend_hidden`)
+# --------------------------------------------------------------------------------------------------------
+def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin, chain, dark, bright_min,
+                bridge, cont, cont_min, resid_max):
+    """`_color_kernels.hidden_ends` (the former numpy code of `detect.color._extend_hidden`): returns runs,
+    fars, conts (M,) each.
+    """
+    from detect.color import _close_runs
+
+    m = len(e)
+    h, w = labels.shape
+    pts = e[:, None, :] + ts[None, :, None] * v[:, None, :]
+    xi = np.rint(pts[..., 0]).astype(np.int64)
+    yi = np.rint(pts[..., 1]).astype(np.int64)
+    inside = (xi >= 0) & (yi >= 0) & (xi < w) & (yi < h)
+    lv = np.where(inside, labels[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)], 0)
+    occ = (lv != 0) & (lv != lab[:, None]) & (ts[None, :] <= reach[:, None])
+    # the run of the occluder from the end (the first 1.5 px may be the rod's own mixed edge)
+    first = np.argmax(occ, axis=1)
+    started = occ[np.arange(m), first] & (first <= 1)
+    gap = ~occ
+    if chain:
+        # with the frame's lengths to choose from, the tip may lie under any of the objects the axis runs
+        # under next: a chain of touching rods, with seams of up to BRIDGE px between the rod's last pixels
+        # and the first object and between the objects (the rod's own pixels between two of them count as
+        # seam); a seam is darker than DARK times the wall (the dark outlines and shadows where real rods
+        # meet), a stretch of bright wall is where a rod ends
+        chain_px = (lv != 0) & (lv != lab[:, None])
+        closed = _close_runs(chain_px, bridge)
+        wall_px = np.zeros_like(occ)
+        if dark:
+            # the brightness of the background pixels a run would go on across: the seams between the
+            # objects and before the first one (of the ends that may move: free ones stay)
+            col = np.arange(len(ts))[None, :]
+            cand = (lv == 0) & (closed | ((col < first[:, None]) & (first[:, None] <= 1 + bridge))) & \
+                move0[:, None]
+            r, q = np.nonzero(cand)
+            flat = np.clip(yi[r, q], 0, h - 1) * w + np.clip(xi[r, q], 0, w - 1)
+            bright = image.reshape(-1, 3)[flat].sum(axis=1, dtype=np.int32)
+            wall_px[r, q] = bright > bright_min
+        gap = ~(closed & ~wall_px)
+        lead = np.cumsum(wall_px, axis=1)
+        started = occ[np.arange(m), first] & ((first <= 1) | ((first <= 1 + bridge) &
+                                                               (lead[np.arange(m), first] == 0)))
+    after = np.where(np.arange(len(ts))[None, :] >= first[:, None], gap, False)
+    stop = np.where(after.any(axis=1), np.argmax(after, axis=1), len(ts))
+    run = np.where(started, stop - first, 0).astype(np.float64)
+    move = move0.copy()
+    # a rod that lies on the other object and ends on it has that object on both sides of its last
+    # pixels; one that dives under it has the object's straight edge across its band (one side at most)
+    occluder = lv[np.arange(m), first]
+    nrm = np.column_stack([-u[:, 1], u[:, 0]])
+    inner = e - 1.5 * v
+    both = np.ones(m, bool)
+    for side in (-1.0, 1.0):
+        p = inner + side * (0.5 * np.maximum(width, 2.0) + 2.0)[:, None] * nrm
+        px = np.rint(p[:, 0]).astype(np.int64)
+        py = np.rint(p[:, 1]).astype(np.int64)
+        ok = (px >= 0) & (py >= 0) & (px < w) & (py < h)
+        both &= ok & (labels[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)] == occluder)
+    move &= ~both
+    runs = np.where(move & (run >= 2), run, 0.0)
+    # more of the rod on the far side of the occluder (a piece too short to be fitted and joined): the
+    # end goes to the far piece's end
+    other = (lv != 0) & (lv != lab[:, None])
+    gap_full = np.where(np.arange(len(ts))[None, :] >= first[:, None], ~other, False)
+    stop_full = np.where(gap_full.any(axis=1), np.argmax(gap_full, axis=1), len(ts))
+    own = lv == lab[:, None]
+    after_own = np.where(np.arange(len(ts))[None, :] >= stop_full[:, None] + 1, ~own, False)
+    own_start = own[np.arange(m), np.minimum(stop_full, len(ts) - 1)] | \
+        own[np.arange(m), np.minimum(stop_full + 1, len(ts) - 1)]
+    far_stop = np.where(after_own.any(axis=1), np.argmax(after_own, axis=1), len(ts))
+    far = started & move & own_start & (stop_full < len(ts) - 2) & (far_stop - stop_full >= 3) & \
+        (far_stop < len(ts))
+    fars = np.where(far, ts[np.minimum(far_stop, len(ts) - 1)] - 0.5, 0.0)
+    conts = np.zeros(m)
+    if cont:
+        conts = continuation(pts, xi, yi, lv, labels, lab, q1, d, width, stop,
+                             started & move & ~both & (run >= 2), image, lin, cont_min, resid_max)
+    return runs, fars, conts
+
+
+def continuation(pts, xi, yi, lv, labels, lab, q1, d, width, stop, ok, img, lin, cont_min, resid_max):
+    """Distance (px, 0 = none) from an end to where the rod's own colour, seen again on its axis past the
+    objects it dives under (samples from `stop` on that the pixel classes read as wall or as its class),
+    stops: a run of at least max(3, CONTINUE · w) samples each on the mixing line from the local wall (the
+    mean of two samples w/2 + 3 px to either side) to the rod's colour (the median of its axis pixels of its
+    class; share ≥ 0.5, residual ≤ 2 END_RESIDUAL: the stretch is lighter or darker than the rod's visible
+    part; the rod's colour at least 2 END_RESIDUAL from the wall), single missing samples bridged; the end
+    of the run.
+
+    pts (M, T, 2), xi, yi, lv (M, T): the axis samples of the ends, their pixel and class; labels (H, W):
+    the pixel classes; lab (M,): the rods' classes; q1, d (M, 2): the rods' first ends and q2 - q1; stop
+    (M,): the first sample past the objects; ok (M,): the ends that may move; img (H, W, 3) uint8; lin:
+    the positions (share of d) of the rod's colour samples; cont_min: CONTINUE; resid_max: 2 END_RESIDUAL.
+    """
+    out = np.zeros(len(lab))
+    nt = lv.shape[1]
+    rows = np.nonzero(ok & (stop < nt))[0]
+    if not len(rows):
+        return out
+    pts, xi, yi, lv, lab, width, stop = pts[rows], xi[rows], yi[rows], lv[rows], lab[rows], width[rows], stop[rows]
+    d = d[rows]
+    u = d / np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    hh, ww = img.shape[:2]
+    # the rod's own colour: the median of its axis pixels of its class
+    ap = q1[rows][:, None, :] + lin[None, :, None] * d[:, None, :]
+    at = _nearest(ap, img.shape)
+    col = img[at].astype(np.float64)
+    col[labels[at] != lab[:, None]] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rods without a pixel of their class: nan
+        rodcol = np.nanmedian(col, axis=1)
+    t = np.arange(nt)[None, :]
+    nrm = np.column_stack([-u[:, 1], u[:, 0]])
+    off = (0.5 * np.maximum(width, 2.0) + 3.0)[:, None, None] * nrm[:, None, :]
+    sides = []
+    for sgn in (-1.0, 1.0):
+        sides.append(img[_nearest(pts + sgn * off, img.shape)].astype(np.float64))
+    bg = 0.5 * (sides[0] + sides[1])
+    c = img[np.clip(yi, 0, hh - 1), np.clip(xi, 0, ww - 1)].astype(np.float64)
+    line = rodcol[:, None, :] - bg
+    ll = np.maximum(np.sum(line * line, axis=2), 1.0)
+    share = np.sum((c - bg) * line, axis=2) / ll
+    resid = np.linalg.norm(c - bg - share[..., None] * line, axis=2)
+    contrast = np.sqrt(ll)
+    good = (share >= 0.5) & (resid <= resid_max) & ((lv == 0) | (lv == lab[:, None])) & \
+        (contrast >= resid_max) & np.isfinite(share)
+    good &= t >= stop[:, None]
+    # close single missing samples
+    gap1 = np.zeros_like(good)
+    gap1[:, 1:-1] = good[:, :-2] & good[:, 2:]
+    good = good | gap1
+    # the run of good samples starting at `stop`
+    bad = ~good & (t >= stop[:, None])
+    first_bad = np.where(bad.any(axis=1), np.argmax(bad, axis=1), nt)
+    n = first_bad - stop
+    need = np.maximum(3.0, cont_min * np.maximum(width, 2.0))
+    use = (n >= need) & (first_bad < nt)
+    out[rows] = np.where(use, first_bad.astype(np.float64), 0.0)
+    return out
+
+
+def _nearest(p: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (rows, columns) of the pixels nearest to the points `p` (..., 2) px, within an image of `shape`."""
+    return (np.clip(np.rint(p[..., 1]).astype(np.int64), 0, shape[0] - 1),
+            np.clip(np.rint(p[..., 0]).astype(np.int64), 0, shape[1] - 1))
+
+
+def _nearest(p: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (rows, columns) of the pixels nearest to the points `p` (..., 2) px, within an image of `shape`."""
+    return (np.clip(np.rint(p[..., 1]).astype(np.int64), 0, shape[0] - 1),
+            np.clip(np.rint(p[..., 0]).astype(np.int64), 0, shape[1] - 1))

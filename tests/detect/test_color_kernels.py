@@ -457,3 +457,108 @@ def test_join_pieces_skips_only_pairs_that_cannot_join(seed):
         assert len(got[0]) < len(lab) - 10  # many pairs joined (the test sees both sides of the limits)
         for g, r in zip(got, ref, strict=True):
             np.testing.assert_allclose(g, r, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------------
+# hidden ends: the numba kernel against the former numpy code
+# --------------------------------------------------------------------------------------------------------
+def _hidden_scene():
+    """Ten free red rods with 80 px silhouettes (the frame's lengths) and four rods at a blue rod (y = 40,
+    100, 160, 220 at x 97-108): one with a dark grey stretch past it (the rod in its shade, read as wall),
+    one with a 5 px red piece past it (fitted and joined), one behind a 3 px dark seam, one lying on it."""
+    img = np.full((300, 560, 3), (152, 150, 145), np.uint8)
+    red = (65, 48, 118)
+    for k in range(10):
+        a = np.radians(-60 + 13 * k)
+        c = np.array([170.0 + 38 * k, 90.0 + 60 * (k % 2)])
+        d = 36.5 * np.array([np.cos(a), np.sin(a)])
+        cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), red, 7, cv2.LINE_AA)
+    cv2.rectangle(img, (97, 5), (108, 295), (126, 97, 40), -1)  # the blue rod
+    cv2.line(img, (44, 40), (96, 40), red, 7, cv2.LINE_AA)
+    img[37:44, 109:121] = (90, 90, 90)  # shaded stretch past the blue rod
+    cv2.line(img, (44, 100), (96, 100), red, 7, cv2.LINE_AA)
+    img[97:104, 109:114] = red  # a short piece past it
+    cv2.line(img, (44, 160), (90, 160), red, 7, cv2.LINE_AA)
+    img[150:171, 94:97] = (90, 90, 90)  # a dark seam before it
+    cv2.line(img, (44, 220), (104, 220), red, 7, cv2.LINE_AA)  # ends on top of it
+    return img
+
+
+def _captured_hidden_ends(monkeypatch, detector, images):
+    """The inputs and outputs of every `hidden_ends` call of the detector on `images`."""
+    calls = []
+    kernel = K.hidden_ends
+
+    def spy(*args):
+        kernel(*args)
+        calls.append(tuple(np.copy(a) if isinstance(a, np.ndarray) else a for a in args))
+
+    with monkeypatch.context() as mp:
+        mp.setattr(K, "hidden_ends", spy)
+        for im in images:
+            detector(im)
+    return calls
+
+
+def _hidden_ends_both(args):
+    """`hidden_ends` of the kernel and the reference on the inputs `args` (outputs last)."""
+    ins = args[:-3]
+    out = tuple(np.full(len(ins[0]), -7.0) for _ in range(3))
+    K.hidden_ends(*ins, *out)
+    return out, R.hidden_ends(*ins)
+
+
+def _hidden_ends_check(calls):
+    """Kernel and reference agree exactly on the captured calls, also with the chain, dark and
+    continuation steps switched off in turn; returns how many ends had a run, a far piece, a continuation."""
+    found = np.zeros(3, int)
+    for args in calls:
+        ker, ref = _hidden_ends_both(args)
+        for a, b, c in zip(ker, ref, args[-3:], strict=True):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(a, c)  # the detector's own call gave the same
+        found += [int(np.sum(k > 0)) for k in ker]
+        for flag in (13, 14, 17):  # chain, dark, cont
+            changed = list(args)
+            changed[flag] = not changed[flag]
+            ker, ref = _hidden_ends_both(tuple(changed))
+            for a, b in zip(ker, ref, strict=True):
+                np.testing.assert_array_equal(a, b)
+    return found
+
+
+def test_hidden_ends_kernel_matches_reference_on_drawn_ends(monkeypatch):
+    """The kernel reads the same runs, far pieces and continuations as the numpy code it replaced, on a
+    scene that holds each case; the detector places those ends as the numpy code did (the shaded stretch
+    ends at x = 120.5, the joined piece's end at 113.5, the end behind the seam under the blue rod)."""
+    from detect.color import ColorDetector
+    from tracker.config import default_palette
+
+    img = _hidden_scene()
+    det = ColorDetector(default_palette())
+    calls = _captured_hidden_ends(monkeypatch, det, [img])
+    assert len(calls) == 2 and calls[0][13] and calls[0][14] and calls[0][17]  # chain, dark, continuation on
+    found = _hidden_ends_check(calls)
+    assert found[0] >= 2 and found[2] >= 1  # ends with a run; one continuation
+    t = det(img)
+    ends = {}
+    for y in (40, 100, 160, 220):
+        k = int(np.argmin(np.abs(t["y1"] - y) + np.abs(t["y2"] - y)))
+        ends[y] = max(float(t["x1"][k]), float(t["x2"][k]))
+    assert abs(ends[40] - 120.5) < 1.5
+    assert abs(ends[100] - 113.5) < 1.5
+    assert 97.0 < ends[160] < 109.0
+    assert ends[220] < 106.0
+
+
+def test_hidden_ends_kernel_matches_reference_on_rendered_frames(monkeypatch, mixture_frames):
+    """The same on two rendered mixture frames (aspect ratios known: no chain, no continuation)."""
+    from detect.color import ColorDetector
+    from detect.stage import aspect_ratios
+    from tracker.config import mixture
+
+    exp = mixture()
+    calls = _captured_hidden_ends(monkeypatch, ColorDetector(exp.palette, aspect=aspect_ratios(exp)),
+                                  [im for im, _ in mixture_frames])
+    found = _hidden_ends_check(calls)
+    assert found[0] >= 50 and found[1] >= 3
