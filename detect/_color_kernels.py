@@ -16,6 +16,11 @@ TOUT_PX = 5.0
 # weight of a Hough band's points in its 2 px flanks against the band (so that a band does not straddle two
 # parallel rods); _color_reference.hough_scores uses the same
 FLANK_PENALTY = 1.0
+#: Profiles across a rod whose integrated rod share gives its width (their median); was 9.
+WIDTH_PROFILES = 17
+#: Least chromaticity difference (channel shares) between a rod colour and the wall for the chromaticity
+#: share of `_coverage`; below it the share on the line between the two colours is used.
+CHROMA_MIN = 0.02
 
 # --------------------------------------------------------------------------------------------------------
 # pixel classification
@@ -1175,6 +1180,34 @@ def _fraction(c, bg, d, dd):
 
 
 @njit(cache=True, nogil=True)
+def _coverage(c, bg, rodc, d, dd):
+    """Share of the rod in a pixel colour `c` between the local background `bg` and the rod colour `rodc`
+    (d = rodc - bg, dd = |d|^2), by chromaticity: a pixel a E + (1 - a) bg, E the rod's colour darkened or
+    lit by any amount (its shaded edges, its highlight), has the chromaticity share a' = a |E| / |c| of
+    the way from bg's to rodc's chromaticity (|.| the channel sum), so a = 1 - (1 - a') |c| / |bg|. A
+    grey shadow on the wall (a' = 0) is not rod: a is at most 1.5 a'. Colours whose chromaticity is
+    that of the wall (|delta chromaticity| < 0.02) fall back to the share on the line bg - rodc
+    (`_fraction`). Clipped to [0, 1].
+    """
+    sc = c[0] + c[1] + c[2]
+    sb = bg[0] + bg[1] + bg[2]
+    sr = rodc[0] + rodc[1] + rodc[2]
+    if sc < 1.0 or sb < 1.0 or sr < 1.0:
+        return _fraction(c, bg, d, dd)
+    dn = 0.0
+    num = 0.0
+    for q in range(3):
+        e = rodc[q] / sr - bg[q] / sb
+        dn += e * e
+        num += (c[q] / sc - bg[q] / sb) * e
+    if dn < CHROMA_MIN * CHROMA_MIN:
+        return _fraction(c, bg, d, dd)
+    a1 = min(max(num / dn, 0.0), 1.0)
+    a = 1.0 - (1.0 - a1) * sc / sb
+    return min(max(a, 0.0), 1.0, 1.5 * a1)
+
+
+@njit(cache=True, nogil=True)
 def refine_rods(image, labels, rods, lab, wall, resid, out):
     """Refine rods to sub-pixel accuracy on the image profile and measure their width and support.
 
@@ -1387,6 +1420,127 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
         out[i, 1] = y1
         out[i, 2] = x2
         out[i, 3] = y2
+
+
+@njit(cache=True, nogil=True)
+def profile_widths(image, labels, rods, lab, out):
+    """Apparent width of each rod (px, the `width` the detector reports) from profiles across it.
+
+    image : (H, W, 3) uint8; labels : (H, W) uint8 pixel classes; rods : (M, 5) float64 x1, y1, x2, y2,
+    width (the refined rods of `refine_rods`); lab : (M,) uint8 class of each rod; out : (M,) float64, filled
+    with the width (the given one where no profile can be measured).
+
+    sum(a) ds over a profile is the width, a the rod's share of a pixel by chromaticity (`_coverage`: the
+    shaded edges of a rod and its edge pixels that read as another class count, a grey shadow on the wall
+    does not), median over `WIDTH_PROFILES` profiles between 15 and 85 % of the length, 0.75 w + 5 px to
+    either side (wide enough for a rod the pixel fit reads too narrow); a profile that runs into another
+    object on one side is measured on its free side (twice the half from the centre line: a rod lying
+    along another object), one blocked on both sides is skipped. The rod's colour is the mean of its axis
+    samples of its class, as in `refine_rods`.
+    """
+    m = rods.shape[0]
+    c = np.empty(3)
+    rodc = np.empty(3)
+    bg = np.empty(3)
+    d = np.empty(3)
+    wid = np.empty(WIDTH_PROFILES)
+    for i in range(m):
+        x1 = rods[i, 0]
+        y1 = rods[i, 1]
+        x2 = rods[i, 2]
+        y2 = rods[i, 3]
+        w = max(rods[i, 4], 2.0)
+        k = lab[i]
+        out[i] = rods[i, 4]
+        length = math.hypot(x2 - x1, y2 - y1)
+        if length < 2.0:
+            continue
+        ux = (x2 - x1) / length
+        uy = (y2 - y1) / length
+        nx = -uy
+        ny = ux
+        nsamp = int(length) + 1
+        rodc[:] = 0.0
+        ncol = 0
+        for j in range(nsamp):
+            t = (j + 0.5) * length / nsamp
+            px = x1 + t * ux
+            py = y1 + t * uy
+            if _label_at(labels, px, py) == k and t > 0.15 * length and t < 0.85 * length \
+                    and _sample(image, px, py, c):
+                rodc += c
+                ncol += 1
+        if ncol < 2:
+            continue
+        rodc /= ncol
+        # profiles across the rod, each wide enough for a rod the pixel fit reads too narrow (its shaded
+        # edges and its edge pixels read as another class); one whose two outer ends are not background is
+        # measured on its free side alone (a rod lying along another object), one with neither is skipped
+        half = 0.75 * w + 5.0
+        ns = int(2 * half / 0.5) + 1
+        mid = ns // 2
+        nv = 0
+        for p in range(WIDTH_PROFILES):
+            t = length * (0.15 + 0.7 * p / (WIDTH_PROFILES - 1))
+            px = x1 + t * ux
+            py = y1 + t * uy
+            if _label_at(labels, px, py) != k:
+                continue
+            bg[:] = 0.0
+            nb = 0
+            free_lo = True
+            free_hi = True
+            inside = True
+            for side in (-1.0, 1.0):
+                for extra in (0.0, 0.5, 1.0):
+                    s = side * (half - extra)
+                    qx = px + s * nx
+                    qy = py + s * ny
+                    if not _sample(image, qx, qy, c):
+                        inside = False
+                    elif _label_at(labels, qx, qy) != 0:
+                        if side < 0:
+                            free_lo = False
+                        else:
+                            free_hi = False
+                if not inside:
+                    break
+            if not inside or not (free_lo or free_hi):
+                continue
+            for side in (-1.0, 1.0):
+                if (side < 0 and not free_lo) or (side > 0 and not free_hi):
+                    continue
+                for extra in (0.0, 0.5, 1.0):
+                    s = side * (half - extra)
+                    _sample(image, px + s * nx, py + s * ny, c)
+                    bg += c
+                    nb += 1
+            bg /= nb
+            for q in range(3):
+                d[q] = rodc[q] - bg[q]
+            dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            if dd < 100.0:
+                continue
+            area = 0.0
+            for j in range(ns):
+                if (j < mid and not free_lo) or (j > mid and not free_hi):
+                    continue
+                s = -half + 0.5 * j
+                if not _sample(image, px + s * nx, py + s * ny, c):
+                    inside = False
+                    break
+                f = _coverage(c, bg, rodc, d, dd)
+                area += f * (0.25 if j == mid and not (free_lo and free_hi) else 0.5)
+            if not inside:
+                continue
+            if not (free_lo and free_hi):
+                area *= 2.0
+            if area < 1.0:
+                continue
+            wid[nv] = area
+            nv += 1
+        if nv >= 1:
+            out[i] = np.median(wid[:nv])
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -13,6 +13,9 @@ from scipy import ndimage
 
 #: How far past a rod's silhouette end (beyond half its width, px) an end is checked to be free.
 TOUT_PX = 5.0
+#: `_color_kernels.WIDTH_PROFILES`, `_color_kernels.CHROMA_MIN`.
+WIDTH_PROFILES = 17
+CHROMA_MIN = 0.02
 
 def _seqsum(a: np.ndarray) -> float:
     """Left-to-right sum (the kernels' order)."""
@@ -460,6 +463,21 @@ def _fraction(c, bg, d, dd):
     return min(max(float(f), 0.0), 1.0)
 
 
+def _coverage(c, bg, rodc, d, dd):
+    """`_color_kernels._coverage`: the rod's share of a pixel by chromaticity."""
+    sc, sb, sr = float(c[0] + c[1] + c[2]), float(bg[0] + bg[1] + bg[2]), float(rodc[0] + rodc[1] + rodc[2])
+    if sc < 1.0 or sb < 1.0 or sr < 1.0:
+        return _fraction(c, bg, d, dd)
+    e = rodc / sr - bg / sb
+    dn = float(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    if dn < CHROMA_MIN * CHROMA_MIN:
+        return _fraction(c, bg, d, dd)
+    g = c / sc - bg / sb
+    a1 = min(max(float(g[0] * e[0] + g[1] * e[1] + g[2] * e[2]) / dn, 0.0), 1.0)
+    a = 1.0 - (1.0 - a1) * sc / sb
+    return min(max(a, 0.0), 1.0, 1.5 * a1)
+
+
 def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
     """`_color_kernels.refine_rods`: (M, 8) x1, y1, x2, y2, width, coverage, occluded, refined flags."""
     out = np.zeros((len(rods), 8))
@@ -596,6 +614,81 @@ def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
                 x2, y2 = ex + shift * vx, ey + shift * vy
                 out[i, 7] += 4.0
         out[i, :4] = (x1, y1, x2, y2)
+    return out
+
+
+def profile_widths(image, labels, rods, lab) -> np.ndarray:
+    """`_color_kernels.profile_widths`: (M,) apparent widths, px."""
+    out = np.zeros(len(rods))
+    for i in range(len(rods)):
+        x1, y1, x2, y2, w0 = (float(v) for v in rods[i])
+        w = max(w0, 2.0)
+        k = int(lab[i])
+        out[i] = w0
+        length = math.hypot(x2 - x1, y2 - y1)
+        if length < 2.0:
+            continue
+        ux, uy = (x2 - x1) / length, (y2 - y1) / length
+        nx, ny = -uy, ux
+        nsamp = int(length) + 1
+        t = (np.arange(nsamp) + 0.5) * length / nsamp
+        v = _label_at(labels, x1 + t * ux, y1 + t * uy)
+        cols = [_sample(image, x1 + tj * ux, y1 + tj * uy) for tj, vj in zip(t, v, strict=True)
+                if vj == k and 0.15 * length < tj < 0.85 * length]
+        cols = [c for c in cols if c is not None]
+        if len(cols) < 2:
+            continue
+        rodc = np.cumsum(np.array(cols), axis=0)[-1] / len(cols)
+        half = 0.75 * w + 5.0
+        ns = int(2 * half / 0.5) + 1
+        mid = ns // 2
+        wid = []
+        for p in range(WIDTH_PROFILES):
+            tp = length * (0.15 + 0.7 * p / (WIDTH_PROFILES - 1))
+            px, py = x1 + tp * ux, y1 + tp * uy
+            if _label_at(labels, px, py) != k:
+                continue
+            free = {}
+            inside = True
+            for side in (-1.0, 1.0):
+                free[side] = True
+                for extra in (0.0, 0.5, 1.0):
+                    s = side * (half - extra)
+                    qx, qy = px + s * nx, py + s * ny
+                    if _sample(image, qx, qy) is None:
+                        inside = False
+                    elif _label_at(labels, qx, qy) != 0:
+                        free[side] = False
+                if not inside:
+                    break
+            if not inside or not (free[-1.0] or free[1.0]):
+                continue
+            bgs = [_sample(image, px + side * (half - extra) * nx, py + side * (half - extra) * ny)
+                   for side in (-1.0, 1.0) if free[side] for extra in (0.0, 0.5, 1.0)]
+            bg = np.cumsum(np.array(bgs), axis=0)[-1] / len(bgs)
+            d = rodc - bg
+            dd = float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            if dd < 100.0:
+                continue
+            both = free[-1.0] and free[1.0]
+            fs = []
+            for j in range(ns):
+                if (j < mid and not free[-1.0]) or (j > mid and not free[1.0]):
+                    continue
+                s = -half + 0.5 * j
+                c = _sample(image, px + s * nx, py + s * ny)
+                if c is None:
+                    inside = False
+                    break
+                fs.append(_coverage(c, bg, rodc, d, dd) * (0.25 if j == mid and not both else 0.5))
+            if not inside:
+                continue
+            area = _seqsum(np.array(fs)) * (1.0 if both else 2.0)
+            if area < 1.0:
+                continue
+            wid.append(area)
+        if wid:
+            out[i] = float(np.median(wid))
     return out
 
 

@@ -457,3 +457,48 @@ def test_join_pieces_skips_only_pairs_that_cannot_join(seed):
         assert len(got[0]) < len(lab) - 10  # many pairs joined (the test sees both sides of the limits)
         for g, r in zip(got, ref, strict=True):
             np.testing.assert_allclose(g, r, atol=1e-9)
+
+
+def _shaded_rod(width, *, rod=(150.0, 112.0, 139.0), wall=(152.0, 150.0, 145.0), neighbour=False):
+    """A horizontal rod `width` px wide from x = 15 to 125 at y = 40, shaded like a cylinder (its edges
+    at 0.6 of its colour: darker than the wall for a colour near the wall's, lilac), blurred (σ 1 px); with
+    `neighbour`, a dark object of another class lying along its lower side from y = 40 + width / 2 on."""
+    s = 4
+    h, w = 80, 140
+    yy, xx = np.mgrid[0:h * s, 0:w * s]
+    x = (xx + 0.5) / s - 0.5
+    y = (yy + 0.5) / s - 0.5
+    r = width / 2
+    dist = np.abs(y - 40.0)
+    inside = (dist <= r) & (x >= 15 + r) & (x <= 125 - r) | (np.hypot(x - 15 - r, y - 40) <= r) \
+        | (np.hypot(x - 125 + r, y - 40) <= r)
+    shade = 0.6 + 0.4 * np.sqrt(np.clip(1 - (dist / r) ** 2, 0, 1))
+    img = np.where(inside[..., None], shade[..., None] * np.array(rod), np.array(wall))
+    other = np.zeros((h * s, w * s), bool)
+    if neighbour:
+        other = (y >= 40 + r) & (y <= 40 + r + 10) & (x >= 10) & (x <= 130)
+        img = np.where(other[..., None], np.array([44.0, 46.0, 53.0]), img)
+    img = img.reshape(h, s, w, s, 3).mean(axis=(1, 3))
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    cover = inside.reshape(h, s, w, s).mean(axis=(1, 3))
+    labels = np.where(cover > 0.5, 1, 0).astype(np.uint8)
+    labels[other.reshape(h, s, w, s).mean(axis=(1, 3)) > 0.5] = 2
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8), labels
+
+
+@pytest.mark.parametrize("neighbour", [False, True])
+def test_profile_widths_read_shaded_edges_and_the_free_side(neighbour):
+    """`profile_widths` against its reference, on a shaded 12 px lilac rod starting from a pixel-fit width of
+    8 px: the width within 0.6 px (measured 11.88 px free and along the dark object, there from the free
+    side), where `refine_rods`, whose profiles must be free on both sides, keeps the start's 8 px along the
+    object."""
+    img, labels = _shaded_rod(12.0, neighbour=neighbour)
+    rods = np.array([[21.0, 40.0, 119.0, 40.0, 8.0]])
+    out = np.zeros(1)
+    K.profile_widths(img, labels, rods, np.array([1], np.uint8), out)
+    np.testing.assert_allclose(out, R.profile_widths(img, labels, rods, np.array([1], np.uint8)), atol=1e-9)
+    assert abs(out[0] - 12.0) < 0.6
+    old = np.zeros((1, 8))
+    K.refine_rods(img, labels, rods, np.array([1], np.uint8), np.array([152.0, 150, 145]), 30.0, old)
+    if neighbour:
+        assert old[0, 4] == 8.0
