@@ -167,13 +167,19 @@ class ColorDetector:
     hidden : float
         An end that stops at an occluder moves this share (0–1) of the occluder's run along the axis
         into it (0.5: the middle; 0: ends stay where the rod disappears).
+    width_profiles : bool
+        Report the apparent width measured by `_color_kernels.profile_widths` (shaded edges, edge pixels
+        read as another class and rods lying along another object read right: thin and thick rods of one
+        colour are told apart by it). False: the refined band width that the ends, limits and score use,
+        on which a palette's learned ``width_px`` (the fit's expected band width) is measured.
     """
 
     def __init__(self, palette: Palette, *, min_length: float = 12.0, max_length: float | None = None,
                  width: float | None = None, expected: int | None = None,
                  roi: Sequence[Sequence[float]] | None = None, min_score: float = 0.4, refine: bool = True,
                  bits: int = 5, max_mahalanobis: float | None = None,
-                 aspect: float | Sequence[float] | None = None, hidden: float = 0.5):
+                 aspect: float | Sequence[float] | None = None, hidden: float = 0.5,
+                 width_profiles: bool = True):
         if not isinstance(palette, Palette):
             raise TypeError(f"palette: must be a tracker.config.Palette, got {type(palette).__name__}")
         if not palette.tracked:
@@ -187,6 +193,7 @@ class ColorDetector:
             max_length = geometry["max_length_px"]
         self.max_length = _positive(max_length, "max_length", allow_none=True)
         self.width = _positive(width, "width", allow_none=True)
+        self.width_profiles = bool(width_profiles)
         if expected is not None and (isinstance(expected, bool) or not isinstance(expected, int | np.integer)
                                      or expected < 1):
             raise ValueError(f"expected: must be an integer >= 1, got {expected!r}")
@@ -428,11 +435,18 @@ class ColorDetector:
         ok &= (npix >= 0.3 * length * np.minimum(width, w_exp))
         if self.roi is not None and len(ok):
             ok &= _inside(self.roi, (q1 + q2) / 2)
+        # the reported width: profiles that read a rod's shaded edges and stop at its neighbours
+        # (`_color_kernels.profile_widths`; the width above, which the ends, limits and score use, reads
+        # the pixel fit's band and misses them)
+        reported = width[ok]
+        if self.refine and self.width_profiles and ok.any():
+            reported = np.zeros(int(ok.sum()))
+            _k.profile_widths(image, labels, np.ascontiguousarray(out[ok, :5]), lab[ok].astype(np.uint8), reported)
         res = Table({
             "color": (lab.astype(np.int16) - 1)[ok],
             "x1": q1[ok, 0].astype(np.float32), "y1": q1[ok, 1].astype(np.float32),
             "x2": q2[ok, 0].astype(np.float32), "y2": q2[ok, 1].astype(np.float32),
-            "width": width[ok].astype(np.float32), "score": score[ok].astype(np.float32),
+            "width": reported.astype(np.float32), "score": score[ok].astype(np.float32),
         })
         if self.expected is not None:
             res = _best_per_color(res, self.expected)

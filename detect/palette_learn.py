@@ -384,7 +384,8 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     pal_extra["background"]["max_mahalanobis"] = pick_distance(MAHALANOBIS, [f for f, _ in scores], scores[0][1])
     draft = Palette(tuple(colors), extra=pal_extra)
     # one detection pass on the learning frames: widths, lengths, region, offsets
-    det = ColorDetector(draft, roi=[])
+    # width_px is the expected band width of the fit: measured on the band widths, not the reported ones
+    det = ColorDetector(draft, roi=[], width_profiles=False)
     widths: list[list[float]] = [[] for _ in range(n)]
     normals, offsets, ends = [], [], []
     lengths = []

@@ -68,12 +68,16 @@ def test_thin_and_thick_rods_told_apart_by_width(mixture_result, exp):
                                   np.c_[det["x1"][ds], det["y1"][ds]], np.c_[det["x2"][ds], det["y2"][ds]], gate=5.0)
             w[c in thin].extend(det["width"][ds[ib]])
     thin_w, thick_w = np.array(w[True]), np.array(w[False])
-    # d1 = 0.75 mm and d2 = 1.35 mm at about 9.4 px/mm: 7 and 12.7 px, a little wider with the blur
-    assert 6.5 < np.median(thin_w) < 9.5
-    assert 11.5 < np.median(thick_w) < 15.5
+    # d1 = 0.75 mm and d2 = 1.35 mm at about 9.4 px/mm: 7 and 12.7 px (d f / z of the matched rods: medians
+    # 7.23 and 12.79 px over the 8 benchmark frames); measured 7.28 and 12.92 px (8.0 and 13.6 before the
+    # chromaticity share)
+    assert 6.8 < np.median(thin_w) < 7.8
+    assert 12.2 < np.median(thick_w) < 13.6
     thr = np.sqrt(np.median(thin_w) * np.median(thick_w))
     correct = (np.sum(thin_w < thr) + np.sum(thick_w >= thr)) / (len(thin_w) + len(thick_w))
-    assert correct >= 0.95  # measured 0.967
+    # measured 0.993 (1 of 152 wrong: a thick rod half covered along its length); 0.967 before the width
+    # profiles read shaded edges, edge pixels of another class and rods lying along another object
+    assert correct >= 0.98
 
 
 # ---- dedicated scenes ------------------------------------------------------------------------------------
@@ -302,3 +306,33 @@ def test_hidden_end_does_not_go_on_across_a_light_shadow():
     xs = _shaded_scene((115, 115, 115))
     assert abs(xs[0] - 20.5) < 1.0
     assert 61.0 < xs[1] < 72.0
+
+
+def test_widths_of_free_rods_and_of_a_rod_along_a_black_one():
+    """Apparent widths against d f / z on one scene: free thick rods of each thick colour (lilac, close to
+    the wall's colour, has shaded edges darker than the wall), two free thin rods, and a brown rod lying
+    along a black one in front of it (its profiles are measured on the free side). Measured: every width
+    within 6 % of d f / z, the brown one 0.94 (before the chromaticity share and the one-sided profiles:
+    lilac 1.09-1.12, the brown one 0.84)."""
+    from simulate.rig import default_rig
+
+    spec = [(7, 2, -25, 0, 12, 30), (7, 2, 0, 6, 12, -20), (4, 2, 25, 0, 12, 60), (5, 2, -25, 0, -12, 100),
+            (6, 2, 0, 0, -12, 10), (8, 2, 0, -2, -10.55, 10), (0, 1, 25, 0, -12, -40), (2, 1, 12, 0, 0, 80)]
+    exp = mixture()
+    image, truth = _scene(exp, spec)
+    t = ColorDetector(exp.palette, aspect=aspect_ratios(exp))(image)
+    cam = default_rig(exp)["cam1"]
+    st = _states(spec)
+    diameter = np.array([exp.rod_types[r - 1].diameter for r in st["rodtype"]])
+    apparent = cam.K[0, 0] * diameter / cam.to_camera(st["center"])[:, 2]
+    ratio = {}
+    for i, s in enumerate(spec):
+        if s[0] == 8:
+            continue
+        ds = np.nonzero(t["color"] == s[0])[0]
+        _, ib, _ = match_rods(np.c_[truth["x1"][[i]], truth["y1"][[i]]], np.c_[truth["x2"][[i]], truth["y2"][[i]]],
+                              np.c_[t["x1"][ds], t["y1"][ds]], np.c_[t["x2"][ds], t["y2"][ds]], gate=5.0)
+        assert len(ib) == 1
+        ratio[i] = float(t["width"][ds[ib[0]]]) / apparent[i]
+    assert all(abs(r - 1.0) <= 0.08 for r in ratio.values()), ratio
+    assert ratio[4] >= 0.9  # the brown rod along the black one
