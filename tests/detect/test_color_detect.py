@@ -69,13 +69,13 @@ def test_thin_and_thick_rods_told_apart_by_width(mixture_result, exp):
             w[c in thin].extend(det["width"][ds[ib]])
     thin_w, thick_w = np.array(w[True]), np.array(w[False])
     # d1 = 0.75 mm and d2 = 1.35 mm at about 9.4 px/mm: 7 and 12.7 px (d f / z of the matched rods: medians
-    # 7.23 and 12.79 px over the 8 benchmark frames); measured 7.28 and 12.92 px (8.0 and 13.6 before the
+    # 7.24 and 12.82 px over the 8 benchmark frames); measured 7.35 and 12.89 px (8.0 and 13.6 before the
     # chromaticity share)
     assert 6.8 < np.median(thin_w) < 7.8
     assert 12.2 < np.median(thick_w) < 13.6
     thr = np.sqrt(np.median(thin_w) * np.median(thick_w))
     correct = (np.sum(thin_w < thr) + np.sum(thick_w >= thr)) / (len(thin_w) + len(thick_w))
-    # measured 0.993 (1 of 152 wrong: a thick rod half covered along its length); 0.967 before the width
+    # measured 0.993 (1 of 150 wrong: a thick rod half covered along its length); 0.967 before the width
     # profiles read shaded edges, edge pixels of another class and rods lying along another object
     assert correct >= 0.98
 
