@@ -1202,6 +1202,32 @@ def _coverage(c, bg, rodc, d, dd):
     return min(max(a, 0.0), 1.0, 1.5 * a1)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _axis_samples(image, labels, x1, y1, ux, uy, length, k, c, rodc):
+    """Samples of a rod's axis, one a pixel: how many lie on its class k and on another tracked class, and the
+    sum of the colours (rodc, filled; c is scratch) of those on k between 15 and 85 % of the length.
+    Returns (own, other, ncol).
+    """
+    nsamp = int(length) + 1
+    own = 0
+    other = 0
+    rodc[:] = 0.0
+    ncol = 0
+    for j in range(nsamp):
+        t = (j + 0.5) * length / nsamp
+        px = x1 + t * ux
+        py = y1 + t * uy
+        v = _label_at(labels, px, py)
+        if v == k:
+            own += 1
+            if t > 0.15 * length and t < 0.85 * length and _sample(image, px, py, c):
+                rodc += c
+                ncol += 1
+        elif v != 0 and v != 255:
+            other += 1
+    return own, other, ncol
+
+
 @njit(cache=True, nogil=True)
 def refine_rods(image, labels, rods, lab, wall, resid, out):
     """Refine rods to sub-pixel accuracy on the image profile and measure their width and support.
@@ -1250,22 +1276,7 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
         ny = ux
         # support of the axis, and the rod's own colour from the samples on its class
         nsamp = int(length) + 1
-        own = 0
-        other = 0
-        rodc[:] = 0.0
-        ncol = 0
-        for j in range(nsamp):
-            t = (j + 0.5) * length / nsamp
-            px = x1 + t * ux
-            py = y1 + t * uy
-            v = _label_at(labels, px, py)
-            if v == k:
-                own += 1
-                if t > 0.15 * length and t < 0.85 * length and _sample(image, px, py, c):
-                    rodc += c
-                    ncol += 1
-            elif v != 0 and v != 255:
-                other += 1
+        own, other, ncol = _axis_samples(image, labels, x1, y1, ux, uy, length, k, c, rodc)
         out[i, 5] = own / nsamp
         out[i, 6] = other / nsamp
         if ncol < 2:
@@ -1454,17 +1465,7 @@ def profile_widths(image, labels, rods, lab, out):
         uy = (y2 - y1) / length
         nx = -uy
         ny = ux
-        nsamp = int(length) + 1
-        rodc[:] = 0.0
-        ncol = 0
-        for j in range(nsamp):
-            t = (j + 0.5) * length / nsamp
-            px = x1 + t * ux
-            py = y1 + t * uy
-            if _label_at(labels, px, py) == k and t > 0.15 * length and t < 0.85 * length \
-                    and _sample(image, px, py, c):
-                rodc += c
-                ncol += 1
+        ncol = _axis_samples(image, labels, x1, y1, ux, uy, length, k, c, rodc)[2]
         if ncol < 2:
             continue
         rodc /= ncol

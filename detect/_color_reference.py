@@ -479,6 +479,13 @@ def _coverage(c, bg, rodc, d, dd):
     return min(max(a, 0.0), 1.0, 1.5 * a1)
 
 
+def _axis_labels(labels, x1, y1, ux, uy, length):
+    """A rod axis sampled once a pixel: (the count, the distances t from (x1, y1), the pixel classes there)."""
+    nsamp = int(length) + 1
+    t = (np.arange(nsamp) + 0.5) * length / nsamp
+    return nsamp, t, _label_at(labels, x1 + t * ux, y1 + t * uy)
+
+
 def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
     """`_color_kernels.refine_rods`: (M, 8) x1, y1, x2, y2, width, coverage, occluded, refined flags."""
     out = np.zeros((len(rods), 8))
@@ -492,9 +499,7 @@ def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
             continue
         ux, uy = (x2 - x1) / length, (y2 - y1) / length
         nx, ny = -uy, ux
-        nsamp = int(length) + 1
-        t = (np.arange(nsamp) + 0.5) * length / nsamp
-        v = _label_at(labels, x1 + t * ux, y1 + t * uy)
+        nsamp, t, v = _axis_labels(labels, x1, y1, ux, uy, length)
         out[i, 5] = np.sum(v == k) / nsamp
         out[i, 6] = np.sum((v != k) & (v != 0) & (v != 255)) / nsamp
         cols = [_sample(image, x1 + tj * ux, y1 + tj * uy) for tj, vj in zip(t, v, strict=True)
@@ -631,9 +636,7 @@ def profile_widths(image, labels, rods, lab) -> np.ndarray:
             continue
         ux, uy = (x2 - x1) / length, (y2 - y1) / length
         nx, ny = -uy, ux
-        nsamp = int(length) + 1
-        t = (np.arange(nsamp) + 0.5) * length / nsamp
-        v = _label_at(labels, x1 + t * ux, y1 + t * uy)
+        nsamp, t, v = _axis_labels(labels, x1, y1, ux, uy, length)
         cols = [_sample(image, x1 + tj * ux, y1 + tj * uy) for tj, vj in zip(t, v, strict=True)
                 if vj == k and 0.15 * length < tj < 0.85 * length]
         cols = [c for c in cols if c is not None]

@@ -29,3 +29,23 @@ def stack(tables):
             cols = {"frame": np.full(len(t), k, np.int32), **cols}
         parts.append(Table(cols))
     return Table.concat(parts)
+
+
+#: BGR of the red rods of the drawn scenes, and of their wall.
+RED = (65, 48, 118)
+WALL = (152, 150, 145)
+
+
+def free_red_rods(width, height, x0, dx):
+    """A wall image (height, width) with ten free red rods, 7 px lines with round caps (80 px silhouettes: the
+    frame's rod lengths for `_length_prior`), centred at x0 + dx k, y 90 or 150, at -60 + 13 k degrees."""
+    import cv2
+
+    img = np.full((height, width, 3), WALL, np.uint8)
+    for k in range(10):
+        a = np.radians(-60 + 13 * k)
+        c = np.array([x0 + dx * k, 90.0 + 60 * (k % 2)])
+        d = 36.5 * np.array([np.cos(a), np.sin(a)])
+        cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), RED, 7, cv2.LINE_AA)
+    return img
+

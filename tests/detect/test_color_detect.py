@@ -7,7 +7,7 @@ the issue's targets (recall and precision 99 %, median 0.5 px) are not reached y
 
 import numpy as np
 import pytest
-from detect_data import stack
+from detect_data import RED, free_red_rods, stack
 
 from detect.color import ColorDetector, detect_rods
 from detect.stage import aspect_ratios
@@ -233,13 +233,8 @@ def _seam_scene(seam):
     stops 3 px before a blue rod; `seam` is the colour of those 3 px (BGR)."""
     import cv2
 
-    img = np.full((300, 500, 3), (152, 150, 145), np.uint8)
-    red = (65, 48, 118)
-    for k in range(10):
-        a = np.radians(-60 + 13 * k)
-        c = np.array([60.0 + 45 * k, 90.0 + 60 * (k % 2)])
-        d = 36.5 * np.array([np.cos(a), np.sin(a)])  # a 7 px line with round caps: an 80 px silhouette
-        cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), red, 7, cv2.LINE_AA)
+    img = free_red_rods(500, 300, 60.0, 45)
+    red = RED
     img[240:261, 94:97] = seam
     cv2.line(img, (24, 250), (90, 250), red, 7, cv2.LINE_AA)
     cv2.rectangle(img, (97, 200), (108, 295), (126, 97, 40), -1)  # the blue rod
@@ -273,13 +268,8 @@ def _shaded_scene(stretch):
     (BGR), which the pixel classes read as wall; wall from x = 84 on."""
     import cv2
 
-    img = np.full((300, 500, 3), (152, 150, 145), np.uint8)
-    red = (65, 48, 118)
-    for k in range(10):
-        a = np.radians(-60 + 13 * k)
-        c = np.array([60.0 + 45 * k, 90.0 + 60 * (k % 2)])
-        d = 36.5 * np.array([np.cos(a), np.sin(a)])
-        cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), red, 7, cv2.LINE_AA)
+    img = free_red_rods(500, 300, 60.0, 45)
+    red = RED
     cv2.line(img, (24, 250), (70, 250), red, 7, cv2.LINE_AA)
     img[247:254, 72:84] = stretch
     cv2.rectangle(img, (61, 200), (71, 295), (126, 97, 40), -1)  # the blue rod

@@ -5,6 +5,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from detect_data import RED, free_red_rods
 
 from detect import _color_kernels as K
 from detect import _color_reference as R
@@ -466,13 +467,8 @@ def _hidden_scene():
     """Ten free red rods with 80 px silhouettes (the frame's lengths) and four rods at a blue rod (y = 40,
     100, 160, 220 at x 97-108): one with a dark grey stretch past it (the rod in its shade, read as wall),
     one with a 5 px red piece past it (fitted and joined), one behind a 3 px dark seam, one lying on it."""
-    img = np.full((300, 560, 3), (152, 150, 145), np.uint8)
-    red = (65, 48, 118)
-    for k in range(10):
-        a = np.radians(-60 + 13 * k)
-        c = np.array([170.0 + 38 * k, 90.0 + 60 * (k % 2)])
-        d = 36.5 * np.array([np.cos(a), np.sin(a)])
-        cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), red, 7, cv2.LINE_AA)
+    img = free_red_rods(560, 300, 170.0, 38)
+    red = RED
     cv2.rectangle(img, (97, 5), (108, 295), (126, 97, 40), -1)  # the blue rod
     cv2.line(img, (44, 40), (96, 40), red, 7, cv2.LINE_AA)
     img[37:44, 109:121] = (90, 90, 90)  # shaded stretch past the blue rod
