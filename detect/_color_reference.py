@@ -486,6 +486,18 @@ def _axis_labels(labels, x1, y1, ux, uy, length):
     return nsamp, t, _label_at(labels, x1 + t * ux, y1 + t * uy)
 
 
+def _axis_colour(image, x1, y1, ux, uy, length, t, v, k):
+    """The rod's own colour: the mean of its axis samples on its class k between 15 and 85 % of the length
+    (summed in order, as the kernel does), None with fewer than two.
+    """
+    cols = [_sample(image, x1 + tj * ux, y1 + tj * uy) for tj, vj in zip(t, v, strict=True)
+            if vj == k and 0.15 * length < tj < 0.85 * length]
+    cols = [c for c in cols if c is not None]
+    if len(cols) < 2:
+        return None
+    return np.cumsum(np.array(cols), axis=0)[-1] / len(cols)
+
+
 def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
     """`_color_kernels.refine_rods`: (M, 8) x1, y1, x2, y2, width, coverage, occluded, refined flags."""
     out = np.zeros((len(rods), 8))
@@ -502,12 +514,9 @@ def refine_rods(image, labels, rods, lab, wall, resid) -> np.ndarray:
         nsamp, t, v = _axis_labels(labels, x1, y1, ux, uy, length)
         out[i, 5] = np.sum(v == k) / nsamp
         out[i, 6] = np.sum((v != k) & (v != 0) & (v != 255)) / nsamp
-        cols = [_sample(image, x1 + tj * ux, y1 + tj * uy) for tj, vj in zip(t, v, strict=True)
-                if vj == k and 0.15 * length < tj < 0.85 * length]
-        cols = [c for c in cols if c is not None]
-        if len(cols) < 2:
+        rodc = _axis_colour(image, x1, y1, ux, uy, length, t, v, k)
+        if rodc is None:
             continue
-        rodc = np.cumsum(np.array(cols), axis=0)[-1] / len(cols)
         half = w / 2.0 + 4.0
         ns = int(2 * half / 0.5) + 1
         wid = []
@@ -637,12 +646,9 @@ def profile_widths(image, labels, rods, lab) -> np.ndarray:
         ux, uy = (x2 - x1) / length, (y2 - y1) / length
         nx, ny = -uy, ux
         nsamp, t, v = _axis_labels(labels, x1, y1, ux, uy, length)
-        cols = [_sample(image, x1 + tj * ux, y1 + tj * uy) for tj, vj in zip(t, v, strict=True)
-                if vj == k and 0.15 * length < tj < 0.85 * length]
-        cols = [c for c in cols if c is not None]
-        if len(cols) < 2:
+        rodc = _axis_colour(image, x1, y1, ux, uy, length, t, v, k)
+        if rodc is None:
             continue
-        rodc = np.cumsum(np.array(cols), axis=0)[-1] / len(cols)
         half = 0.75 * w + 5.0
         ns = int(2 * half / 0.5) + 1
         mid = ns // 2
