@@ -1473,8 +1473,9 @@ def profile_widths(image, labels, rods, lab, out):
         # edges and its edge pixels read as another class); one whose two outer ends are not background is
         # measured on its free side alone (a rod lying along another object), one with neither is skipped
         half = 0.75 * w + 5.0
-        ns = int(2 * half / 0.5) + 1
-        mid = ns // 2
+        # samples every 0.5 px, the middle one on the axis (a one-sided profile doubles the half from it)
+        mid = int(2 * half)
+        ns = 2 * mid + 1
         nv = 0
         for p in range(WIDTH_PROFILES):
             t = length * (0.15 + 0.7 * p / (WIDTH_PROFILES - 1))
@@ -1521,7 +1522,7 @@ def profile_widths(image, labels, rods, lab, out):
             for j in range(ns):
                 if (j < mid and not free_lo) or (j > mid and not free_hi):
                     continue
-                s = -half + 0.5 * j
+                s = 0.5 * (j - mid)
                 if not _sample(image, px + s * nx, py + s * ny, c):
                     inside = False
                     break

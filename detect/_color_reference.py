@@ -650,8 +650,9 @@ def profile_widths(image, labels, rods, lab) -> np.ndarray:
         if rodc is None:
             continue
         half = 0.75 * w + 5.0
-        ns = int(2 * half / 0.5) + 1
-        mid = ns // 2
+        # samples every 0.5 px, the middle one on the axis (a one-sided profile doubles the half from it)
+        mid = int(2 * half)
+        ns = 2 * mid + 1
         wid = []
         for p in range(WIDTH_PROFILES):
             tp = length * (0.15 + 0.7 * p / (WIDTH_PROFILES - 1))
@@ -685,7 +686,7 @@ def profile_widths(image, labels, rods, lab) -> np.ndarray:
             for j in range(ns):
                 if (j < mid and not free[-1.0]) or (j > mid and not free[1.0]):
                     continue
-                s = -half + 0.5 * j
+                s = 0.5 * (j - mid)
                 c = _sample(image, px + s * nx, py + s * ny)
                 if c is None:
                     inside = False
@@ -931,12 +932,6 @@ def continuation(pts, xi, yi, lv, labels, lab, q1, d, width, stop, ok, img, lin,
     use = (n >= need) & (first_bad < nt)
     out[rows] = np.where(use, first_bad.astype(np.float64), 0.0)
     return out
-
-
-def _nearest(p: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (rows, columns) of the pixels nearest to the points `p` (..., 2) px, within an image of `shape`."""
-    return (np.clip(np.rint(p[..., 1]).astype(np.int64), 0, shape[0] - 1),
-            np.clip(np.rint(p[..., 0]).astype(np.int64), 0, shape[1] - 1))
 
 
 def _nearest(p: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:

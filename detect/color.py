@@ -170,7 +170,9 @@ class ColorDetector:
         Report the apparent width measured by `_color_kernels.profile_widths` (shaded edges, edge pixels
         read as another class and rods lying along another object read right: thin and thick rods of one
         colour are told apart by it). False: the refined band width that the ends, limits and score use,
-        on which a palette's learned ``width_px`` (the fit's expected band width) is measured.
+        on which a palette's learned ``width_px`` (the fit's expected band width) is measured. Only with
+        `refine` (without it the band width is reported). Rods within 0.75 w + 5 px of the image border
+        and parallel to it keep the band width (their profiles leave the image).
     """
 
     def __init__(self, palette: Palette, *, min_length: float = 12.0, max_length: float | None = None,
@@ -532,7 +534,11 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
     conts = []
     cont = lengths is not None and dark is not None and CONTINUE > 0
     lin = np.linspace(0.1, 0.9, 17)
+    # the kernel reads the image at points clamped to the labels' shape, with bounds checks off: the image
+    # must be at least that large (the placeholder without `dark` is never read: dark and cont are off)
     image = dark[0] if dark is not None else np.zeros((1, 1, 3), np.uint8)
+    if dark is not None and image.shape[:2] != labels.shape:
+        raise ValueError(f"image: shape {image.shape[:2]} is not the labels' {labels.shape}")
     bright_min = 3.0 * DARK * float(np.mean(dark[1])) if dark is not None else 0.0
     for end, bit in ((0, 2), (1, 4)):
         e = np.ascontiguousarray(q1 if end == 0 else q2)

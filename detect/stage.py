@@ -188,7 +188,7 @@ def detect_frames(source: FrameSource | str | os.PathLike, *, palette: Palette, 
         No progress bar.
     **options
         Keyword options of `detect.color.ColorDetector` (min_length, max_length, width, expected, roi,
-        min_score, refine, bits, max_mahalanobis, aspect).
+        min_score, refine, bits, max_mahalanobis, aspect, hidden, width_profiles).
 
     Returns
     -------

@@ -48,4 +48,3 @@ def free_red_rods(width, height, x0, dx):
         d = 36.5 * np.array([np.cos(a), np.sin(a)])
         cv2.line(img, tuple(np.rint(c - d).astype(int)), tuple(np.rint(c + d).astype(int)), RED, 7, cv2.LINE_AA)
     return img
-

@@ -588,18 +588,44 @@ def _shaded_rod(width, *, rod=(150.0, 112.0, 139.0), wall=(152.0, 150.0, 145.0),
 
 
 @pytest.mark.parametrize("neighbour", [False, True])
-def test_profile_widths_read_shaded_edges_and_the_free_side(neighbour):
+@pytest.mark.parametrize("start", [6.6, 7.0, 7.6, 8.0, 9.0])
+@pytest.mark.parametrize("reverse", [False, True])
+def test_profile_widths_read_shaded_edges_and_the_free_side(neighbour, start, reverse):
     """`profile_widths` against its reference, on a shaded 12 px lilac rod starting from a pixel-fit width of
-    8 px: the width within 0.6 px (measured 11.88 px free and along the dark object, there from the free
-    side), where `refine_rods`, whose profiles must be free on both sides, keeps the start's 8 px along the
-    object."""
+    6.6-9 px, either way round: the width within 0.05 px of 11.88 px (measured free and along the dark
+    object, there from the free side, whatever the start: the middle sample lies on the axis), where
+    `refine_rods`, whose profiles must be free on both sides, keeps the start's width along the object."""
     img, labels = _shaded_rod(12.0, neighbour=neighbour)
-    rods = np.array([[21.0, 40.0, 119.0, 40.0, 8.0]])
+    ends = [119.0, 40.0, 21.0, 40.0] if reverse else [21.0, 40.0, 119.0, 40.0]
+    rods = np.array([ends + [start]])
     out = np.zeros(1)
     K.profile_widths(img, labels, rods, np.array([1], np.uint8), out)
     np.testing.assert_allclose(out, R.profile_widths(img, labels, rods, np.array([1], np.uint8)), atol=1e-9)
-    assert abs(out[0] - 12.0) < 0.6
+    assert abs(out[0] - 11.88) < 0.05
     old = np.zeros((1, 8))
     K.refine_rods(img, labels, rods, np.array([1], np.uint8), np.array([152.0, 150, 145]), 30.0, old)
     if neighbour:
-        assert old[0, 4] == 8.0
+        assert old[0, 4] == start
+
+
+def test_profile_widths_kernel_is_its_reference_on_every_branch():
+    """Several rods in one call: oblique, either way round, along the image border (profiles leave the
+    image: skipped), shorter than 2 px, with no axis pixel of their class, on a patch of the wall's colour
+    (no contrast): the kernel equals the reference, and rods it cannot measure keep their start width."""
+    img, labels = _shaded_rod(12.0, neighbour=True)
+    img[5:20, 20:60] = (152, 150, 145)
+    labels[5:20, 20:60] = 1
+    rods = np.array([
+        [21.0, 40.0, 119.0, 40.0, 8.0],
+        [119.0, 43.0, 30.0, 37.0, 8.0],  # oblique, the other way round
+        [21.0, 1.0, 119.0, 1.0, 8.0],    # along the top border
+        [50.0, 40.0, 51.0, 40.0, 8.0],   # shorter than 2 px
+        [21.0, 70.0, 119.0, 70.0, 8.0],  # no axis pixel of its class
+        [22.0, 12.0, 58.0, 12.0, 8.0],   # the wall-coloured patch
+    ])
+    lab = np.ones(len(rods), np.uint8)
+    out = np.zeros(len(rods))
+    K.profile_widths(img, labels, rods, lab, out)
+    np.testing.assert_allclose(out, R.profile_widths(img, labels, rods, lab), atol=1e-9)
+    assert abs(out[0] - 11.88) < 0.05 and abs(out[1] - 11.88) < 0.6
+    assert np.all(out[2:] == 8.0)
