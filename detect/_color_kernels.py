@@ -1174,31 +1174,45 @@ def _fraction(c, bg, d, dd):
     return min(max(f, 0.0), 1.0)
 
 
-@njit(cache=True, nogil=True)
-def _coverage(c, bg, rodc, d, dd):
-    """Share of the rod in a pixel colour `c` between the local background `bg` and the rod colour `rodc`
-    (d = rodc - bg, dd = |d|^2), by chromaticity: a pixel a E + (1 - a) bg, E the rod's colour darkened or
-    lit by any amount (its shaded edges, its highlight), has the chromaticity share a' = a |E| / |c| of
-    the way from bg's to rodc's chromaticity (|.| the channel sum), so a = 1 - (1 - a') |c| / |bg|. A
-    grey shadow on the wall (a' = 0) is not rod: a is at most 1.5 a'. Colours whose chromaticity is
-    that of the wall (|delta chromaticity| < 0.02) fall back to the share on the line bg - rodc
-    (`_fraction`). Clipped to [0, 1].
+@njit(cache=True, nogil=True, inline="always")
+def _chroma_step(bg, rodc, e, bgn):
+    """The per-profile part of `_coverage`: fills e (3,) with the chromaticity step from the background `bg`
+    to the rod colour `rodc` (rodc / |rodc| - bg / |bg|, |.| the channel sum) and bgn (3,) with bg / |bg|;
+    returns |e|^2, or -1 where `_coverage` falls back to `_fraction` for every pixel (a channel sum below 1,
+    or a step below CHROMA_MIN).
     """
-    sc = c[0] + c[1] + c[2]
     sb = bg[0] + bg[1] + bg[2]
     sr = rodc[0] + rodc[1] + rodc[2]
-    if sc < 1.0 or sb < 1.0 or sr < 1.0:
-        return _fraction(c, bg, d, dd)
+    if sb < 1.0 or sr < 1.0:
+        return -1.0
     dn = 0.0
+    for q in range(3):
+        bgn[q] = bg[q] / sb
+        e[q] = rodc[q] / sr - bg[q] / sb
+        dn += e[q] * e[q]
+    if dn < CHROMA_MIN * CHROMA_MIN:
+        return -1.0
+    return dn
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _coverage(c, bg, d, dd, e, bgn, dn):
+    """Share of the rod in a pixel colour `c` between the local background `bg` and the rod colour
+    (d = rod - bg, dd = |d|^2; e, bgn, dn from `_chroma_step`), by chromaticity: a pixel a E + (1 - a) bg,
+    E the rod's colour darkened or lit by any amount (its shaded edges, its highlight), has the chromaticity
+    share a' = a |E| / |c| of the way from bg's to the rod's chromaticity (|.| the channel sum), so
+    a = 1 - (1 - a') |c| / |bg|. A grey shadow on the wall (a' = 0) is not rod: a is at most 1.5 a'. Colours
+    whose chromaticity is that of the wall (|delta chromaticity| < CHROMA_MIN) fall back to the share on the
+    line bg - rod (`_fraction`). Clipped to [0, 1].
+    """
+    sc = c[0] + c[1] + c[2]
+    if sc < 1.0 or dn < 0.0:
+        return _fraction(c, bg, d, dd)
     num = 0.0
     for q in range(3):
-        e = rodc[q] / sr - bg[q] / sb
-        dn += e * e
-        num += (c[q] / sc - bg[q] / sb) * e
-    if dn < CHROMA_MIN * CHROMA_MIN:
-        return _fraction(c, bg, d, dd)
+        num += (c[q] / sc - bgn[q]) * e[q]
     a1 = min(max(num / dn, 0.0), 1.0)
-    a = 1.0 - (1.0 - a1) * sc / sb
+    a = 1.0 - (1.0 - a1) * sc / (bg[0] + bg[1] + bg[2])
     return min(max(a, 0.0), 1.0, 1.5 * a1)
 
 
@@ -1450,6 +1464,8 @@ def profile_widths(image, labels, rods, lab, out):
     bg = np.empty(3)
     d = np.empty(3)
     wid = np.empty(WIDTH_PROFILES)
+    e = np.empty(3)
+    bgn = np.empty(3)
     for i in range(m):
         x1 = rods[i, 0]
         y1 = rods[i, 1]
@@ -1518,6 +1534,7 @@ def profile_widths(image, labels, rods, lab, out):
             dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
             if dd < 100.0:
                 continue
+            dn = _chroma_step(bg, rodc, e, bgn)
             area = 0.0
             for j in range(ns):
                 if (j < mid and not free_lo) or (j > mid and not free_hi):
@@ -1526,7 +1543,7 @@ def profile_widths(image, labels, rods, lab, out):
                 if not _sample(image, px + s * nx, py + s * ny, c):
                     inside = False
                     break
-                f = _coverage(c, bg, rodc, d, dd)
+                f = _coverage(c, bg, d, dd, e, bgn, dn)
                 area += f * (0.25 if j == mid and not (free_lo and free_hi) else 0.5)
             if not inside:
                 continue
