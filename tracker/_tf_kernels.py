@@ -24,7 +24,7 @@ with ``D`` the order-th difference operator of shape (n − order, n) applied to
 
 For k = 3 and order 2 (the tracker's case) the hot loops are also written out with k and the bandwidth (8)
 literal (`_nt_scaling3`, `_assemble3`, `_corrector3`, `_kkt_solve3`, `_max_step3`, `_newton_hessian3`,
-`_band_cholesky8`, `_band_solve8`, `_band_solve_inv8`): the same floating-point operations in the same order as
+`_band_cholesky8`, `_band_solve8`): the same floating-point operations in the same order as
 the general loops, so the results are bit-identical (the tests compare them kernel by kernel), about twice as
 fast.
 
@@ -165,7 +165,7 @@ def band_solve(ub, bw, b):
     """Solve Rᵀ R x = b in place of `b` with the factor of `band_cholesky`."""
     n = ub.shape[0]
     if bw == 8 and n > 8:
-        _band_solve8(ub, b)
+        _band_solve8(ub, ub[:, 0], b, True)
         return
     for j in range(n):
         b[j] /= ub[j, 0]
@@ -177,81 +177,6 @@ def band_solve(ub, bw, b):
         for d in range(1, min(bw, n - 1 - j) + 1):
             s -= ub[j, d] * b[j + d]
         b[j] = s / ub[j, 0]
-
-
-@njit(cache=True, error_model="numpy")
-def _band_solve8(ub, b):
-    """`band_solve` for half-bandwidth 8 and n > 8 with the neighbouring entries in locals (as
-    `_band_solve_inv8`): the same operations in the same order (bit-identical).
-    """
-    n = ub.shape[0]
-    j0 = n - 8
-    c0 = b[0]
-    c1 = b[1]
-    c2 = b[2]
-    c3 = b[3]
-    c4 = b[4]
-    c5 = b[5]
-    c6 = b[6]
-    c7 = b[7]
-    for j in range(j0):
-        c8 = b[j + 8]
-        f = c0 / ub[j, 0]
-        b[j] = f
-        c0 = c1 - ub[j, 1] * f
-        c1 = c2 - ub[j, 2] * f
-        c2 = c3 - ub[j, 3] * f
-        c3 = c4 - ub[j, 4] * f
-        c4 = c5 - ub[j, 5] * f
-        c5 = c6 - ub[j, 6] * f
-        c6 = c7 - ub[j, 7] * f
-        c7 = c8 - ub[j, 8] * f
-    b[j0] = c0
-    b[j0 + 1] = c1
-    b[j0 + 2] = c2
-    b[j0 + 3] = c3
-    b[j0 + 4] = c4
-    b[j0 + 5] = c5
-    b[j0 + 6] = c6
-    b[j0 + 7] = c7
-    for j in range(j0, n):
-        b[j] /= ub[j, 0]
-        f = b[j]
-        for d in range(1, n - j):
-            b[j + d] -= ub[j, d] * f
-    for j in range(n - 1, j0 - 1, -1):
-        s = b[j]
-        for d in range(1, n - j):
-            s -= ub[j, d] * b[j + d]
-        b[j] = s / ub[j, 0]
-    x1 = b[j0]
-    x2 = b[j0 + 1]
-    x3 = b[j0 + 2]
-    x4 = b[j0 + 3]
-    x5 = b[j0 + 4]
-    x6 = b[j0 + 5]
-    x7 = b[j0 + 6]
-    x8 = b[j0 + 7]
-    for j in range(j0 - 1, -1, -1):
-        s = b[j]
-        s -= ub[j, 1] * x1
-        s -= ub[j, 2] * x2
-        s -= ub[j, 3] * x3
-        s -= ub[j, 4] * x4
-        s -= ub[j, 5] * x5
-        s -= ub[j, 6] * x6
-        s -= ub[j, 7] * x7
-        s -= ub[j, 8] * x8
-        s = s / ub[j, 0]
-        b[j] = s
-        x8 = x7
-        x7 = x6
-        x6 = x5
-        x5 = x4
-        x4 = x3
-        x3 = x2
-        x2 = x1
-        x1 = s
 
 
 @njit(cache=True, error_model="numpy")
@@ -261,7 +186,7 @@ def band_solve_inv(ub, bw, inv, b):
     """
     n = ub.shape[0]
     if bw == 8 and n > 8:
-        _band_solve_inv8(ub, inv, b)
+        _band_solve8(ub, inv, b, False)
         return
     for j in range(n):
         f = b[j] * inv[j]
@@ -276,10 +201,11 @@ def band_solve_inv(ub, bw, inv, b):
 
 
 @njit(cache=True, error_model="numpy")
-def _band_solve_inv8(ub, inv, b):
-    """`band_solve_inv` for half-bandwidth 8 and n > 8: the 8 entries of b next to the substitution's row
-    held in locals (no store-to-load round trip on the critical path); the same operations in the same order
-    (bit-identical), about a third faster.
+def _band_solve8(ub, inv, b, divide):
+    """`band_solve` (`divide`: by the factor's diagonal) and `band_solve_inv` (else: times its reciprocals
+    `inv`) for half-bandwidth 8 and n > 8: the 8 entries of b next to the substitution's row held in locals (no
+    store-to-load round trip on the critical path); the same operations in the same order (bit-identical),
+    about a third faster.
     """
     n = ub.shape[0]
     j0 = n - 8
@@ -293,7 +219,7 @@ def _band_solve_inv8(ub, inv, b):
     c7 = b[7]
     for j in range(j0):
         c8 = b[j + 8]
-        f = c0 * inv[j]
+        f = c0 / ub[j, 0] if divide else c0 * inv[j]
         b[j] = f
         c0 = c1 - ub[j, 1] * f
         c1 = c2 - ub[j, 2] * f
@@ -312,7 +238,7 @@ def _band_solve_inv8(ub, inv, b):
     b[j0 + 6] = c6
     b[j0 + 7] = c7
     for j in range(j0, n):
-        f = b[j] * inv[j]
+        f = b[j] / ub[j, 0] if divide else b[j] * inv[j]
         b[j] = f
         for d in range(1, n - j):
             b[j + d] -= ub[j, d] * f
@@ -320,7 +246,7 @@ def _band_solve_inv8(ub, inv, b):
         s = b[j]
         for d in range(1, n - j):
             s -= ub[j, d] * b[j + d]
-        b[j] = s * inv[j]
+        b[j] = s / ub[j, 0] if divide else s * inv[j]
     x1 = b[j0]
     x2 = b[j0 + 1]
     x3 = b[j0 + 2]
@@ -339,7 +265,7 @@ def _band_solve_inv8(ub, inv, b):
         s -= ub[j, 6] * x6
         s -= ub[j, 7] * x7
         s -= ub[j, 8] * x8
-        s = s * inv[j]
+        s = s / ub[j, 0] if divide else s * inv[j]
         b[j] = s
         x8 = x7
         x7 = x6
