@@ -138,8 +138,25 @@ def label_components(labels, active, min_area, by_label):
         if parent[i] == i and count[i] >= min_area:
             final[i] = k
             k += 1
+    start, pos, xs, ys, comp_label = _pixel_lists(final, count, k)
+    for y in range(h):
+        for x in range(w):
+            i = ids[y, x]
+            if i >= 0:
+                f = final[i]
+                if f >= 0:
+                    _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
+    return comp_label, start, xs, ys
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pixel_lists(final, count, k):
+    """The layout of `label_components`' pixel lists for the k components kept (final[i]: the component
+    of provisional id i, -1 dropped; count[i]: its pixels): (start, pos: the next free slot of each, xs, ys,
+    comp_label), the lists to be filled in raster order by `_put_pixel`.
+    """
     start = np.zeros(k + 1, np.int64)
-    for i in range(nprov):
+    for i in range(len(final)):
         if final[i] >= 0:
             start[final[i] + 1] = count[i]
     for i in range(k):
@@ -148,18 +165,17 @@ def label_components(labels, active, min_area, by_label):
     xs = np.empty(start[k], np.int32)
     ys = np.empty(start[k], np.int32)
     comp_label = np.zeros(k, np.uint8)
-    for y in range(h):
-        for x in range(w):
-            i = ids[y, x]
-            if i >= 0:
-                f = final[i]
-                if f >= 0:
-                    p = pos[f]
-                    xs[p] = x
-                    ys[p] = y
-                    pos[f] = p + 1
-                    comp_label[f] = labels[y, x]
-    return comp_label, start, xs, ys
+    return start, pos, xs, ys, comp_label
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put_pixel(f, x, y, label, pos, xs, ys, comp_label):
+    """Append pixel (x, y) of label `label` to component f's list (`_pixel_lists`)."""
+    p = pos[f]
+    xs[p] = x
+    ys[p] = y
+    pos[f] = p + 1
+    comp_label[f] = label
 
 
 @njit(cache=True, nogil=True)
@@ -203,18 +219,11 @@ def gather_components(ids, n, labels, min_area):
         if count[i] >= min_area:
             final[i] = k
             k += 1
-    start = np.zeros(k + 1, np.int64)
+    start, pos, xs, ys, comp_label = _pixel_lists(final, count, k)
     comp_id = np.empty(k, np.int32)
     for i in range(n):
         if final[i] >= 0:
-            start[final[i] + 1] = count[i]
             comp_id[final[i]] = i
-    for i in range(k):
-        start[i + 1] += start[i]
-    pos = start[:-1].copy()
-    xs = np.empty(start[k], np.int32)
-    ys = np.empty(start[k], np.int32)
-    comp_label = np.zeros(k, np.uint8)
     boxes = np.empty((k, 4), np.int32)
     boxes[:, 0] = w
     boxes[:, 1] = h
@@ -227,11 +236,7 @@ def gather_components(ids, n, labels, min_area):
                 continue
             f = final[i]
             if f >= 0:
-                p = pos[f]
-                xs[p] = x
-                ys[p] = y
-                pos[f] = p + 1
-                comp_label[f] = labels[y, x]
+                _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
                 if x < boxes[f, 0]:
                     boxes[f, 0] = x
                 if x > boxes[f, 2]:
