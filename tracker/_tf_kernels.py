@@ -277,6 +277,23 @@ def _band_solve8(ub, inv, b, divide):
         x1 = s
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _ray_exit(a2, b, c):
+    """Where the ray u + α d (u inside) leaves a second-order cone: the first α ≥ 0 at which
+    (u0 + α d0)² − ‖u1 + α d1‖² = a2 α² + 2 b α + c falls to 0, inf if it never leaves; a2 = d0² − ‖d1‖²,
+    b = u0 d0 − u1·d1, c = u0² − ‖u1‖² (`_soc_step`, `_cone_step3`).
+    """
+    if a2 < 0.0:
+        sq = math.sqrt(max(b * b - a2 * c, 0.0))
+        return c / (sq - b) if b < 0.0 else (b + sq) / (-a2)
+    if b >= 0.0:
+        return np.inf
+    disc = b * b - a2 * c
+    if disc < 0.0:
+        return np.inf
+    return c / (math.sqrt(disc) - b)
+
+
 @njit(cache=True, error_model="numpy")
 def _soc_step(u0, u1, d0, d1):
     """Largest α ≥ 0 with (u0, u1) + α (d0, d1) in the second-order cone (u strictly inside); inf if none."""
@@ -289,20 +306,7 @@ def _soc_step(u0, u1, d0, d1):
         ud += u1[a] * d1[a]
     nu = math.sqrt(nu)
     c = (u0 - nu) * (u0 + nu)
-    a2 = d0 * d0 - nd
-    b = u0 * d0 - ud
-    if a2 < 0.0:
-        disc = b * b - a2 * c
-        sq = math.sqrt(max(disc, 0.0))
-        if b < 0.0:
-            return c / (sq - b)
-        return (b + sq) / (-a2)
-    if b >= 0.0:
-        return np.inf
-    disc = b * b - a2 * c
-    if disc < 0.0:
-        return np.inf
-    return c / (math.sqrt(disc) - b)
+    return _ray_exit(d0 * d0 - nd, u0 * d0 - ud, c)
 
 
 @njit(cache=True, error_model="numpy")
@@ -528,17 +532,7 @@ def _cone_step3(u0, u10, u11, u12, c, d0, d1, d2, d3):
     """
     nd = 0.0 + d1 * d1 + d2 * d2 + d3 * d3
     ud = 0.0 + u10 * d1 + u11 * d2 + u12 * d3
-    a2 = d0 * d0 - nd
-    b = u0 * d0 - ud
-    if a2 < 0.0:
-        sq = math.sqrt(max(b * b - a2 * c, 0.0))
-        return c / (sq - b) if b < 0.0 else (b + sq) / (-a2)
-    if b >= 0.0:
-        return np.inf
-    disc = b * b - a2 * c
-    if disc < 0.0:
-        return np.inf
-    return c / (math.sqrt(disc) - b)
+    return _ray_exit(d0 * d0 - nd, u0 * d0 - ud, c)
 
 
 @njit(cache=True, error_model="numpy")
