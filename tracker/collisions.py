@@ -48,6 +48,7 @@ __all__ = [
     "TrackData",
     "classify_events",
     "closest_points",
+    "pair_impulse",
     "probe_kink",
     "segment_distance",
     "wall_positions",
@@ -112,6 +113,23 @@ class CollisionParams:
         of its own within `time_tol`, whose measured centre shows a kink of any direction pointing away from the
         wall rod (`push_cos`) with a χ² gain ≥ this (noise units, 3 degrees of freedom, time within ±1 frame) was
         hit by it: both get a particle row. 0 turns it off.
+    second_wall_angle, second_wall_tol : float
+        Edges and corners: a wall event whose rod has an end cap within `second_wall_tol` (m) of a wall of
+        another axis, with the velocity change within `second_wall_angle` (degrees) of its inward normal, is a
+        collision with that wall too (a second wall row); an angle of 0 turns it off.
+    pair_scan_z : float
+        Joint pair-impulse scan (needs the tracks): two tracks at contact (fitted centres and axes, surface gap
+        ≤ `complete_contact_tol` on a frame, ≤ `contact_tol` at the kink time) where neither has an event or a row
+        within `time_tol` are tested for one impulse that pushes them apart along the contact normal (the
+        velocity changes s n / m_a and −s n / m_b, one amplitude s > 0, both rods' measured centres between their
+        knots, at most ±10 frames, a line per axis and rod; `pair_impulse`): z = s / σ_s ≥ this makes a particle
+        collision of the two (a row each). 0 turns it off.
+    pair_scan_local_z : float
+        The same test on ±6 frames must reach this z as well (a kink, not a slow curvature of a lasting contact
+        over the long window).
+    pair_scan_split : float
+        Largest χ² (1 degree of freedom) of the two rods' amplitudes fitted separately against the shared one:
+        both rods must show the impulse, not one rod's kink alone.
     """
 
     wall_tol: float = 2.5e-3
@@ -132,11 +150,15 @@ class CollisionParams:
     wall_probe_gain: float = 9.0
     second_wall_angle: float = 65.0
     second_wall_tol: float = 1.5e-3
+    pair_scan_z: float = 3.0
+    pair_scan_local_z: float = 2.0
+    pair_scan_split: float = 4.0
 
     def __post_init__(self) -> None:
         for name in ("wall_tol", "pair_wall_tol", "contact_tol", "complete_contact_tol", "time_tol", "momentum_tol",
                      "merge_frames", "time_window", "complete_significance", "probe_z", "wall_probe_gain",
-                     "second_wall_angle", "second_wall_tol"):
+                     "second_wall_angle", "second_wall_tol", "pair_scan_z", "pair_scan_local_z",
+                     "pair_scan_split"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"collisions: {name} must be a finite number >= 0, got {v!r}")
@@ -376,6 +398,254 @@ def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0,
     return best
 
 
+def _hinge_at(tr: TrackData, tau: float, window: float, min_frames: int):
+    """The hinge (t − τ)₊ made orthogonal to a line, applied to the measured centres in noise units, and its
+    squared norm: (ht · Y (3,), ‖ht‖²) on the measured frames strictly between the knots next to τ, at most
+    `window` frames away, with τ inside (two frames on each side); None with fewer than `min_frames`.
+    """
+    f = tr.frames.astype(np.float64)
+    left = max([k for k in tr.knots if k < tau], default=-np.inf)
+    right = min([k for k in tr.knots if k > tau], default=np.inf)
+    sel = np.all(np.isfinite(tr.observed), axis=1) & (f > max(left, tau - window)) & (f < min(right, tau + window))
+    if sel.sum() < min_frames:
+        return None
+    ts = f[sel]
+    if not ts[2] <= tau <= ts[-3]:
+        return None
+    u = ts - tau
+    h = np.maximum(u, 0.0)
+    su, suu, sh, suh = u.sum(), u @ u, h.sum(), u @ h
+    n = len(u)
+    det = n * suu - su * su
+    b1 = (n * suh - su * sh) / det
+    b0 = (sh - b1 * su) / n
+    ht = h - b0 - b1 * u
+    hh = float(ht @ ht)
+    if hh <= 1e-12:
+        return None
+    return ht @ (tr.observed[sel] / tr.noise), hh
+
+
+def pair_impulse(a: TrackData, b: TrackData, tau: float, normal: np.ndarray, mass_a: float, mass_b: float, *,
+                 fps: float, window: float = 10.0, min_frames: int = 8) -> tuple[float, float, float, float]:
+    """Test two tracks for one impulse between them at a given time: a collision neither fit found.
+
+    Both rods' measured centres strictly between their knots next to τ (at most `window` frames away) are
+    fitted, in noise units, by a line per axis and rod plus the velocity changes s n / m_a (rod a) and
+    −s n / m_b (rod b) from τ on: one amplitude s (the impulse, kg m/s; s > 0 pushes the rods apart when n
+    points from b to a).
+
+    Parameters
+    ----------
+    a, b : TrackData
+    tau : float
+        Kink time, frames.
+    normal : (3,) float ndarray
+        Unit contact normal from b to a.
+    mass_a, mass_b : float
+        kg.
+    fps : float
+    window : float
+        Frames.
+    min_frames : int
+        Fewest measured frames of each rod in the window.
+
+    Returns
+    -------
+    z, s, z_a, z_b : float
+        s over its standard error, s, and the z of the same direction on each rod's data alone (the split
+        χ², z_a² + z_b² − z², is 1-dof χ² distributed when both rods show the one impulse); zeros when a rod
+        has too few frames.
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    num = den = 0.0
+    parts = []
+    for tr, sgn, m in ((a, 1.0, mass_a), (b, -1.0, mass_b)):
+        hz = _hinge_at(tr, tau, window, min_frames)
+        if hz is None:
+            return 0.0, 0.0, 0.0, 0.0
+        hy, hh = hz
+        g = sgn * n / (m * fps * tr.noise)
+        nu, de = float(g @ hy), float(g @ g) * hh
+        if de <= 0:
+            return 0.0, 0.0, 0.0, 0.0
+        num += nu
+        den += de
+        parts.append(nu / math.sqrt(de))
+    return num / math.sqrt(den), num / den, parts[0], parts[1]
+
+
+def _hinge_stats(tr: TrackData, taus: np.ndarray, window: float, min_frames: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_hinge_at` for many τ at once, from prefix sums: (ht · Y (m, 3), ‖ht‖² (m,), valid (m,))."""
+    ok = np.all(np.isfinite(tr.observed), axis=1)
+    t = tr.frames[ok].astype(np.float64)
+    m = len(taus)
+    hy, hh, valid = np.zeros((m, 3)), np.zeros(m), np.zeros(m, bool)
+    if len(t) < max(min_frames, 5):
+        return hy, hh, valid
+    t0 = t[0]
+    t = t - t0
+    y = tr.observed[ok] / tr.noise
+    y = y - y.mean(axis=0)
+    tau = np.asarray(taus, dtype=np.float64) - t0
+    kn = np.sort(np.asarray(tr.knots, dtype=np.float64)) - t0
+    if len(kn):
+        k = np.searchsorted(kn, tau, side="left")             # knots < τ: kn[:k]
+        left = np.where(k > 0, kn[np.maximum(k - 1, 0)], -np.inf)
+        k = np.searchsorted(kn, tau, side="right")            # knots > τ: kn[k:]
+        right = np.where(k < len(kn), kn[np.minimum(k, len(kn) - 1)], np.inf)
+    else:
+        left = np.full(m, -np.inf)
+        right = np.full(m, np.inf)
+    lo = np.searchsorted(t, np.maximum(left, tau - window), side="right")
+    hi = np.searchsorted(t, np.minimum(right, tau + window), side="left")
+    n = hi - lo
+    valid = n >= min_frames
+    valid[valid] = (t[lo[valid] + 2] <= tau[valid]) & (t[hi[valid] - 3] >= tau[valid])
+    if not valid.any():
+        return hy, hh, valid
+    z1 = np.concatenate([[0.0], np.cumsum(t)])
+    z2 = np.concatenate([[0.0], np.cumsum(t * t)])
+    zy = np.concatenate([np.zeros((1, 3)), np.cumsum(y, axis=0)])
+    zty = np.concatenate([np.zeros((1, 3)), np.cumsum(t[:, None] * y, axis=0)])
+    lo, hi, tau, nn = lo[valid], hi[valid], tau[valid], n[valid].astype(np.float64)
+    mid = np.clip(np.searchsorted(t, tau, side="right"), lo, hi)      # t > τ from mid on
+    su = z1[hi] - z1[lo] - nn * tau
+    suu = z2[hi] - z2[lo] - 2 * tau * (z1[hi] - z1[lo]) + nn * tau * tau
+    hn = (hi - mid).astype(np.float64)
+    sh = z1[hi] - z1[mid] - hn * tau
+    shh = z2[hi] - z2[mid] - 2 * tau * (z1[hi] - z1[mid]) + hn * tau * tau       # Σ h² = Σ u h
+    det = nn * suu - su * su
+    b1 = (nn * shh - su * sh) / det
+    b0 = (sh - b1 * su) / nn
+    sy = zy[hi] - zy[lo]
+    suy = zty[hi] - zty[lo] - tau[:, None] * sy
+    shy = zty[hi] - zty[mid] - tau[:, None] * (zy[hi] - zy[mid])
+    hy[valid] = shy - b0[:, None] * sy - b1[:, None] * suy
+    hh[valid] = shh - b0 * sh - b1 * shh
+    valid[valid] = hh[valid] > 1e-12
+    return hy, hh, valid
+
+
+def _pair_scan(prm: CollisionParams, experiment: Experiment, tracks: Mapping[int, TrackData],
+               busy: Mapping[int, np.ndarray]) -> list[tuple[int, int, float]]:
+    """The joint pair-impulse scan (`CollisionParams.pair_scan_z`): (a, b, τ) per collision found.
+
+    The contacts are searched on the frame grid of the fitted centres and axes (surface gap ≤
+    `complete_contact_tol`), away from both rods' events and rows (`busy`: frames per track, ± `time_tol`);
+    each run of such frames of a pair is scanned for the impulse of `pair_impulse` at τ on a 0.25-frame grid
+    from half a frame before its first to half a frame after its last frame (the normal from the fitted
+    centres and axes at τ); the best τ is kept when z ≥ `pair_scan_z`, the split χ² ≤ `pair_scan_split`, the
+    gap at τ ≤ `contact_tol` and the ±6-frame z ≥ `pair_scan_local_z`. Candidates are taken best first, one
+    per rod within `time_tol`. Vectorised over the (run, τ) grid (`_hinge_stats`).
+    """
+    ids, f0, C, U = _track_grid(tracks)
+    nt, nf = C.shape[:2]
+    if nt < 2:
+        return []
+    ell, dia, mass = _rod_properties(experiment, np.array([tracks[int(i)].rodtype for i in ids]))
+    hs = (ell - dia) / 2
+    fr = np.arange(nf, dtype=np.float64) + f0
+    free = np.ones((nt, nf), bool)
+    for r, i in enumerate(ids):
+        bf = np.sort(np.asarray(busy.get(int(i), ()), dtype=np.float64))
+        if len(bf):
+            k = np.searchsorted(bf, fr)
+            near = np.minimum(np.abs(fr - bf[np.maximum(k - 1, 0)]), np.abs(bf[np.minimum(k, len(bf) - 1)] - fr))
+            free[r] = near > prm.time_tol
+    free &= np.all(np.isfinite(C), axis=2) & np.all(np.isfinite(U), axis=2)
+    tol = prm.complete_contact_tol
+    # contacts: pairs (ra < rb) and frames with the centres within reach, then the segments' gap
+    pa, pb, pf = [], [], []
+    for r in range(nt - 1):
+        with np.errstate(invalid="ignore"):
+            d = np.linalg.norm(C[r + 1:] - C[r][None], axis=2)                  # (nt - r - 1, nf)
+            reach = (hs[r] + hs[r + 1:] + (dia[r] + dia[r + 1:]) / 2 + tol)[:, None]
+            q, f = np.nonzero((d <= reach) & free[r][None] & free[r + 1:])
+        pa.append(np.full(len(q), r))
+        pb.append(q + r + 1)
+        pf.append(f)
+    pa, pb, pf = np.concatenate(pa), np.concatenate(pb), np.concatenate(pf)
+    if not len(pa):
+        return []
+    c1, c2 = closest_points(C[pa, pf] - hs[pa, None] * U[pa, pf], C[pa, pf] + hs[pa, None] * U[pa, pf],
+                            C[pb, pf] - hs[pb, None] * U[pb, pf], C[pb, pf] + hs[pb, None] * U[pb, pf])
+    touch = np.linalg.norm(c1 - c2, axis=1) - (dia[pa] + dia[pb]) / 2 <= tol
+    pa, pb, pf = pa[touch], pb[touch], pf[touch]
+    if not len(pa):
+        return []
+    o = np.lexsort((pf, pb, pa))
+    pa, pb, pf = pa[o], pb[o], pf[o]
+    # runs of consecutive frames of one pair, each scanned from half a frame before to half a frame after
+    brk = np.flatnonzero((np.diff(pa) != 0) | (np.diff(pb) != 0) | (np.diff(pf) != 1)) + 1
+    starts, stops = np.concatenate([[0], brk]), np.concatenate([brk, [len(pa)]])
+    nst = 4 * (pf[stops - 1] - pf[starts]) + 5                                  # τ per run
+    run = np.repeat(np.arange(len(starts)), nst)
+    step = np.arange(len(run)) - np.repeat(np.cumsum(nst) - nst, nst)
+    ra, rb = pa[starts][run], pb[starts][run]
+    tau = fr[pf[starts]][run] - 0.5 + 0.25 * step
+    x = tau - f0
+    i0 = np.floor(x).astype(np.int64)
+    inside = (i0 >= 0) & (i0 + 1 < nf)
+    run, ra, rb, tau, i0, x = run[inside], ra[inside], rb[inside], tau[inside], i0[inside], x[inside]
+    al = (x - i0)[:, None]
+    ca, cb = (1 - al) * C[ra, i0] + al * C[ra, i0 + 1], (1 - al) * C[rb, i0] + al * C[rb, i0 + 1]
+    ua, ub = (1 - al) * U[ra, i0] + al * U[ra, i0 + 1], (1 - al) * U[rb, i0] + al * U[rb, i0 + 1]
+    fin = np.all(np.isfinite(ca) & np.isfinite(cb) & np.isfinite(ua) & np.isfinite(ub), axis=1)
+    run, ra, rb, tau, ca, cb, ua, ub = run[fin], ra[fin], rb[fin], tau[fin], ca[fin], cb[fin], ua[fin], ub[fin]
+    ua = ua / np.linalg.norm(ua, axis=1, keepdims=True)
+    ub = ub / np.linalg.norm(ub, axis=1, keepdims=True)
+    q1, q2 = closest_points(ca - hs[ra, None] * ua, ca + hs[ra, None] * ua, cb - hs[rb, None] * ub,
+                            cb + hs[rb, None] * ub)
+    dd = np.linalg.norm(q1 - q2, axis=1)
+    sep = dd > 1e-9
+    run, ra, rb, tau, q1, q2, dd = run[sep], ra[sep], rb[sep], tau[sep], q1[sep], q2[sep], dd[sep]
+    nrm = (q1 - q2) / dd[:, None]
+    # the hinge sums of each rod at its τ values
+    hyA, hhA, okA = np.zeros((len(tau), 3)), np.zeros(len(tau)), np.zeros(len(tau), bool)
+    hyB, hhB, okB = np.zeros_like(hyA), np.zeros_like(hhA), np.zeros_like(okA)
+    for r in np.unique(np.concatenate([ra, rb])):
+        tr = tracks[int(ids[r])]
+        for sel, hy_, hh_, ok_ in ((ra == r, hyA, hhA, okA), (rb == r, hyB, hhB, okB)):
+            if sel.any():
+                hy_[sel], hh_[sel], ok_[sel] = _hinge_stats(tr, tau[sel], 10.0, 8)
+    noise = np.array([tracks[int(i)].noise for i in ids])
+    gA = nrm / (mass[ra, None] * experiment.fps * noise[ra])
+    gB = -nrm / (mass[rb, None] * experiment.fps * noise[rb])
+    nuA, nuB = np.sum(gA * hyA, axis=1), np.sum(gB * hyB, axis=1)
+    deA, deB = np.sum(gA * gA, axis=1) * hhA, np.sum(gB * gB, axis=1) * hhB
+    ok = okA & okB & (deA > 0) & (deB > 0)
+    z = np.where(ok, (nuA + nuB) / np.sqrt(np.where(ok, deA + deB, 1.0)), -np.inf)
+    if not len(z):
+        return []
+    # the best τ of each run
+    o = np.lexsort((-z, run))
+    first = o[np.concatenate([[True], np.diff(run[o]) != 0])]
+    cands = []
+    for q in first[z[first] >= prm.pair_scan_z]:
+        a, b = int(ra[q]), int(rb[q])
+        za, zb = nuA[q] / math.sqrt(deA[q]), nuB[q] / math.sqrt(deB[q])
+        gap = dd[q] - (dia[a] + dia[b]) / 2
+        if gap > prm.contact_tol or za * za + zb * zb - z[q] * z[q] > prm.pair_scan_split:
+            continue
+        ta, tb = tracks[int(ids[a])], tracks[int(ids[b])]
+        if pair_impulse(ta, tb, float(tau[q]), nrm[q], mass[a], mass[b], fps=experiment.fps,
+                        window=6.0)[0] < prm.pair_scan_local_z:
+            continue
+        cands.append((float(z[q]), int(ids[a]), int(ids[b]), float(tau[q])))
+    cands.sort(key=lambda c: -c[0])
+    out: list[tuple[int, int, float]] = []
+    taken: dict[int, list[float]] = {}
+    for _, a_id, b_id, t_ in cands:
+        if any(abs(t - t_) <= prm.time_tol for p in (a_id, b_id) for t in taken.get(p, ())):
+            continue
+        taken.setdefault(a_id, []).append(t_)
+        taken.setdefault(b_id, []).append(t_)
+        out.append((a_id, b_id, t_))
+    return out
+
+
 def _track_grid(tracks: Mapping[int, TrackData]):
     """Fitted centres and axes of all tracks on one frame grid (NaN outside a track)."""
     ids = np.array(sorted(tracks), dtype=np.int64)
@@ -419,7 +689,16 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     _check_events(events)
     n = len(events)
     if n == 0:
-        return Table.empty("collisions")
+        rows = (_pair_scan(prm, experiment, tracks, {})
+                if prm.pair_scan_z > 0 and tracks is not None and len(tracks) > 1 else [])
+        if not rows:
+            return Table.empty("collisions")
+        sc = sorted([(a, t, b) for a, b, t in rows] + [(b, t, a) for a, b, t in rows])
+        fr = np.array([r[1] for r in sc], dtype=np.float64)
+        return Table({"time": (fr - experiment.cooling_start_frame) / experiment.fps, "frame": fr,
+                      "particle": np.array([r[0] for r in sc], np.int32),
+                      "kind": np.full(len(sc), KIND_PARTICLE, np.int8),
+                      "partner": np.array([r[2] for r in sc], np.int32)})
     order = np.lexsort((events["frame"], events["particle"]))
     ev = events.select(order)
     part = np.asarray(ev["particle"], dtype=np.int64)
@@ -582,6 +861,14 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
             comp_i.append(int(b))
             comp_p.append(a_id)
         probe_rows = probe_rows + wall_rows
+    # ---- joint pair-impulse scan: two tracks at contact where neither has an event or a row
+    scan_rows = []
+    if prm.pair_scan_z > 0 and tracks is not None and len(tracks) > 1:
+        busy = {int(p): frame[part == p] for p in np.unique(part)}
+        for b, a_id, tau in probe_rows:
+            busy[a_id] = np.append(busy.get(a_id, np.zeros(0)), tau)
+        for a_id, b_id, tau in _pair_scan(prm, experiment, tracks, busy):
+            scan_rows += [(a_id, tau, b_id), (b_id, tau, a_id)]
 
     # ---- a rod hit by a tracked rod while it touches a wall: the wall event too (the velocity change is the
     # sum of both impulses, so only its sign along the wall normal is asked for)
@@ -604,8 +891,9 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
                                      np.full(len(second_i), KIND_PARTICLE, np.int8)])
     else:
         extra_kind = np.full(len(extra), KIND_WALL, np.int8)
-    if len(extra) or probe_rows:
-        pr = np.array([(a_id, tau, part[b]) for b, a_id, tau in probe_rows], dtype=np.float64).reshape(-1, 3)
+    if len(extra) or probe_rows or scan_rows:
+        pr = np.array([(a_id, tau, part[b]) for b, a_id, tau in probe_rows] + scan_rows,
+                      dtype=np.float64).reshape(-1, 3)
         part = np.concatenate([part, part[extra], pr[:, 0].astype(np.int64)])
         frame = np.concatenate([frame, frame[extra], pr[:, 1]])
         kind = np.concatenate([kind, extra_kind, np.full(len(pr), KIND_PARTICLE, np.int8)])

@@ -3,6 +3,7 @@ geometry, and input validation — on hand-made events with a known answer."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -439,3 +440,98 @@ def test_a_hit_into_an_edge_is_a_collision_with_both_walls():
     c[0] += 1.5e-3                                  # 2 mm from the x− wall: beyond second_wall_tol
     assert rows([0.1, 0.0, 0.15]) == [(KIND_WALL, -5)]
     assert rows([0.1, 0.0, 0.15], CollisionParams(second_wall_tol=2.5e-3)) == [(KIND_WALL, -5), (KIND_WALL, -1)]
+
+
+def _pair(seed=0, dv1=None, dv2=None, kink=120.3, z2=0.0011, n=40):
+    """Rod 1 (thin, along x) and rod 2 (thin, along y, z2 above it: at contact for 1.1 mm) moving together along x
+    at 0.05 m/s, with optional velocity changes (m/s) at frame `kink`; 0.1 mm of noise on the measured centres."""
+    t1 = _track(n=n, seed=2 * seed, center=(-0.01, 0.0, 0.0), kink=None if dv1 is None else kink,
+                dv=(0.0, 0.0, 0.0) if dv1 is None else dv1)
+    t2 = _track(n=n, seed=2 * seed + 1, center=(-0.01, 0.0, z2), axis=(0, 1, 0), kink=None if dv2 is None else kink,
+                dv=(0.0, 0.0, 0.0) if dv2 is None else dv2)
+    return {1: t1, 2: t2}
+
+
+def test_hinge_stats_match_the_reference():
+    """The pair scan's hinge sums from prefix sums (`_hinge_stats`, all τ at once) equal the direct
+    orthogonalisation (`_hinge_at`) on a track with knots and missing frames, and both reject the same τ."""
+    from tracker.collisions import TrackData, _hinge_at, _hinge_stats
+
+    tr = _track(n=60, kink=130.0, dv=(0.01, -0.02, 0.005), seed=3)
+    obs = tr.observed.copy()
+    obs[[5, 6, 21, 40]] = np.nan
+    tr = TrackData(tr.frames, tr.center, tr.axis, obs, tr.noise, np.array([118.6, 141.2]), 1)
+    taus = np.arange(99.0, 161.0, 0.25)
+    for window in (6.0, 10.0):
+        hy, hh, ok = _hinge_stats(tr, taus, window, 8)
+        ref = [_hinge_at(tr, float(t), window, 8) for t in taus]
+        np.testing.assert_array_equal(ok, [r is not None for r in ref])
+        assert 0.5 * len(taus) < ok.sum() < len(taus)
+        for q in np.flatnonzero(ok):
+            np.testing.assert_allclose(hy[q], ref[q][0], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(hh[q], ref[q][1], rtol=1e-9)
+
+
+def test_pair_impulse_finds_a_shared_impulse():
+    """`pair_impulse`: rods 1 and 2 pushed apart by one impulse (±8 mm/s along the normal, 0.08 mm per frame
+    against 0.1 mm of noise) at frame 120.3: z ≥ 4, the impulse within 25 % of m Δv, both rods' own z positive
+    and the split χ² small; the impulse on one rod only gives a split χ² ≥ the default `pair_scan_split`;
+    pushed together, z < 0; without a kink z ≥ 3 on at most 1 % of 300 noise draws (one τ: a standard normal)."""
+    from tracker.collisions import pair_impulse
+
+    m = EXP.rod_types[0].mass
+    n = np.array([0.0, 0.0, -1.0])                 # from rod 2 (above) to rod 1
+    dv = 0.008
+    tr = _pair(dv1=(0, 0, -dv), dv2=(0, 0, dv))
+    z, s, za, zb = pair_impulse(tr[1], tr[2], 120.25, n, m, m, fps=EXP.fps)
+    assert z >= 4 and abs(s - m * dv) <= 0.25 * m * dv and za > 0 and zb > 0 and za * za + zb * zb - z * z < 2
+    tr = _pair(dv1=(0, 0, -3 * dv))
+    z, _, za, zb = pair_impulse(tr[1], tr[2], 120.25, n, m, m, fps=EXP.fps)
+    assert za * za + zb * zb - z * z >= CollisionParams().pair_scan_split
+    tr = _pair(dv1=(0, 0, dv), dv2=(0, 0, -dv))
+    assert pair_impulse(tr[1], tr[2], 120.25, n, m, m, fps=EXP.fps)[0] < 0
+    zs = np.array([pair_impulse(*_pair(seed=k).values(), 120.25, n, m, m, fps=EXP.fps)[0] for k in range(300)])
+    assert abs(np.mean(zs)) < 0.2 and 0.8 < np.std(zs) < 1.2 and np.mean(zs >= 3) <= 0.01
+    assert pair_impulse(*_pair(n=7).values(), 103.0, n, m, m, fps=EXP.fps) == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_pair_scan_finds_a_collision_neither_fit_found():
+    """Two tracks at contact, neither with an event, pushed apart by one impulse (±20 mm/s along the normal) at
+    frame 120.3: the joint pair-impulse scan gives both a particle row (each the other's partner) within half a
+    frame of it, with or without other events in the table. Not with the scan off, without the tracks, with the
+    kink on one rod only, with opposite kinks along the contact plane (no push along the normal), with the rods
+    4 mm apart, or with an event of one rod nearby."""
+    far = events([(9, 300.0, [0.03, 0, 0], [0.03, 0.0, 0.0], [0, 0, 1], 1)])
+    empty = events([(9, 300.0, [0.03, 0, 0], [0.03, 0.0, 0.0], [0, 0, 1], 1)]).select(np.zeros(1, bool))
+    kicked = _pair(dv1=(0, 0, -0.02), dv2=(0, 0, 0.02))
+    for ev in (far, empty):
+        out = classify_events(ev, static(), tracks=kicked)
+        rows = out.select(out["particle"] != 9)
+        assert rows["particle"].tolist() == [1, 2] and rows["partner"].tolist() == [2, 1]
+        assert rows["kind"].tolist() == [KIND_PARTICLE] * 2
+        np.testing.assert_allclose(rows["frame"], 120.3, atol=0.5)
+        np.testing.assert_allclose(rows["time"], (rows["frame"] - EXP.cooling_start_frame) / EXP.fps)
+    near = events([(1, 121.0, [0, 0, -0.02], [0, 0, 0], [1, 0, 0], 1)])
+    knotted = {1: dataclasses.replace(kicked[1], knots=np.array([121.0])), 2: kicked[2]}    # the event's knot
+    for ev, trs, prm in ((far, kicked, CollisionParams(pair_scan_z=0.0)), (far, None, None),
+                         (far, _pair(dv1=(0, 0, -0.04)), None),
+                         (far, _pair(dv1=(0, 0.02, 0), dv2=(0, -0.02, 0)), None),
+                         (far, _pair(dv1=(0, 0, -0.02), dv2=(0, 0, 0.02), z2=0.0051), None),
+                         (near, knotted, CollisionParams(probe_z=0.0))):
+        out = classify_events(ev, static(), params=prm, tracks=trs)
+        assert not np.any((out["particle"] == 2) | (out["partner"] == 2)), (prm, trs is None)
+
+
+def test_pair_scan_false_alarms_and_reach():
+    """Noise-only pairs in contact for 40 frames (the longest run a scan sees: 140 kink times): the scan adds a
+    pair on at most 3 % of 200 noise draws (measured 1.75 % over 400); with ±20 mm/s it finds the collision on
+    at least 90 % of 50 draws, with ±10 mm/s on at least 60 %."""
+    from tracker.collisions import _pair_scan
+
+    prm, ex = CollisionParams(), static()
+    assert sum(len(_pair_scan(prm, ex, _pair(seed=k), {})) for k in range(200)) <= 6
+    for dv, share in ((0.02, 0.9), (0.01, 0.6)):
+        hit = [any(abs(t - 120.3) <= 1 for _, _, t in _pair_scan(prm, ex, _pair(seed=k, dv1=(0, 0, -dv),
+                                                                               dv2=(0, 0, dv)), {}))
+               for k in range(50)]
+        assert np.mean(hit) >= share, dv
