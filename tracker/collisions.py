@@ -22,6 +22,9 @@ velocity), with the rod's fitted centre and axis at the event time and its chang
 - **wall probe**: with the tracks, a rod at contact with a wall event's rod and without an event of its own is
   tested for a kink of free direction at that time pointing away from the wall rod (χ² gain ≥ `wall_probe_gain`);
   if one shows it, both get a particle row (the wall rod's kink stands for both hits);
+- **pair scan**: with the tracks, two rods at contact where neither has an event or a row are tested for one
+  impulse pushing them apart along the contact normal, on both rods' measured centres at once (`pair_impulse`,
+  z ≥ `pair_scan_z`): a collision neither rod's fit could afford to find; both get a particle row;
 - **particle, partner unknown** (-99): every other event (most partners are untracked black rods);
 - **edges and corners**: a wall event whose rod touches a wall of another axis too, with the velocity change
   pointing away from it (within `second_wall_angle`), is a collision with both walls;
@@ -677,7 +680,9 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     tracks : mapping of track id → TrackData, optional
         The tracks (the same ids as the events); with them an event left without a partner looks for a rod at
         contact without an event of its own whose measured centre shows the opposite velocity change
-        (`probe_kink`; `CollisionParams.probe_z`).
+        (`probe_kink`; `CollisionParams.probe_z`), a rod at contact with a wall event's rod for a kink of its own
+        (`wall_probe_gain`), and two rods at contact without events for one impulse between them
+        (`pair_impulse`; `pair_scan_z`).
 
     Returns
     -------
