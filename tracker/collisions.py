@@ -153,7 +153,7 @@ class CollisionParams:
     wall_probe_gain: float = 9.0
     second_wall_angle: float = 65.0
     second_wall_tol: float = 1.5e-3
-    pair_scan_z: float = 3.0
+    pair_scan_z: float = 3.5
     pair_scan_local_z: float = 2.0
     pair_scan_split: float = 4.0
 

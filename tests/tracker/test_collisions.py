@@ -524,12 +524,12 @@ def test_pair_scan_finds_a_collision_neither_fit_found():
 
 def test_pair_scan_false_alarms_and_reach():
     """Noise-only pairs in contact for 40 frames (the longest run a scan sees: 140 kink times): the scan adds a
-    pair on at most 3 % of 200 noise draws (measured 1.75 % over 400); with ±20 mm/s it finds the collision on
-    at least 90 % of 50 draws, with ±10 mm/s on at least 60 %."""
+    pair on at most 2 % of 200 noise draws (measured 0.75 % over 400; 1.75 % at z ≥ 3); with ±20 mm/s it finds
+    the collision on at least 90 % of 50 draws (94 % of 100), with ±10 mm/s on at least 60 % (74 %)."""
     from tracker.collisions import _pair_scan
 
     prm, ex = CollisionParams(), static()
-    assert sum(len(_pair_scan(prm, ex, _pair(seed=k), {})) for k in range(200)) <= 6
+    assert sum(len(_pair_scan(prm, ex, _pair(seed=k), {})) for k in range(200)) <= 4
     for dv, share in ((0.02, 0.9), (0.01, 0.6)):
         hit = [any(abs(t - 120.3) <= 1 for _, _, t in _pair_scan(prm, ex, _pair(seed=k, dv1=(0, 0, -dv),
                                                                                dv2=(0, 0, dv)), {}))
