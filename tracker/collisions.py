@@ -37,8 +37,10 @@ Times in the output follow DESIGN.md: ``frame`` is the sub-frame event time in c
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -123,13 +125,13 @@ class CollisionParams:
     pair_scan_z : float
         Joint pair-impulse scan (needs the tracks): two tracks at contact (fitted centres and axes, surface gap
         ≤ `complete_contact_tol` on a frame, ≤ `contact_tol` at the kink time) where neither has an event or a row
-        within `time_tol` are tested for one impulse that pushes them apart along the contact normal (the
-        velocity changes s n / m_a and −s n / m_b, one amplitude s > 0, both rods' measured centres between their
-        knots, at most ±10 frames, a line per axis and rod; `pair_impulse`): z = s / σ_s ≥ this makes a particle
-        collision of the two (a row each). 0 turns it off.
+        within `time_tol` of the kink time are tested for one impulse that pushes them apart along the contact
+        normal (the velocity changes s n / m_a and −s n / m_b, one amplitude s > 0, both rods' measured centres
+        between their knots and event times next to the kink, at most ±10 frames, a line per axis and rod;
+        `pair_impulse`): z = s / σ_s ≥ this makes a particle collision of the two (a row each). 0 turns it off.
     pair_scan_local_z : float
         The same test on ±6 frames must reach this z as well (a kink, not a slow curvature of a lasting contact
-        over the long window).
+        over the long window). There is no off value: 0 still rejects a negative local z.
     pair_scan_split : float
         Largest χ² (1 degree of freedom) of the two rods' amplitudes fitted separately against the shared one:
         both rods must show the impulse, not one rod's kink alone.
@@ -321,8 +323,51 @@ class TrackData:
     rodtype: int
 
 
+#: The kink tests' fit window (`probe_kink`, `pair_impulse`, the pair scan): the measured centres at most this
+#: many frames from the kink time, between the track's knots (and event times) next to it, ...
+_KINK_WINDOW = 10.0
+#: ... and at least this many of them (τ needs two frames on each side: never fewer than 5).
+_KINK_MIN_FRAMES = 8
+#: The pair scan's local check (`CollisionParams.pair_scan_local_z`): the same test on ± this many frames.
+_LOCAL_WINDOW = 6.0
+
+
+def _real(name: str, v, *, low: float = 0.0, strict: bool = True) -> float:
+    """The number v as a float, finite and > low (≥ low unless strict); else an error naming the parameter."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        raise TypeError(f"collisions: {name} must be a real number, got {type(v).__name__}")
+    f = float(v)
+    if not (math.isfinite(f) and (f > low if strict else f >= low)):
+        raise ValueError(f"collisions: {name} must be a finite number {'>' if strict else '>='} {low:g}, got {v!r}")
+    return f
+
+
+def _check_kink_test(name: str, tr, *, fps, window, min_frames) -> None:
+    """The arguments every kink test shares: a TrackData with a positive noise, fps and window > 0,
+    min_frames an integer ≥ 5 (τ two frames inside the window).
+    """
+    if not isinstance(tr, TrackData):
+        raise TypeError(f"collisions: {name} must be a TrackData, got {type(tr).__name__}")
+    noise = np.asarray(tr.noise, dtype=np.float64)
+    if noise.shape != (3,) or not np.all(np.isfinite(noise) & (noise > 0)):
+        raise ValueError(f"collisions: {name}.noise must be 3 finite numbers > 0, got {tr.noise!r}")
+    _real("fps", fps)
+    _real("window", window)
+    if isinstance(min_frames, bool) or not isinstance(min_frames, numbers.Integral) or min_frames < 5:
+        raise ValueError(f"collisions: min_frames must be an integer >= 5, got {min_frames!r}")
+
+
+def _vector3(name: str, v, *, nonzero: bool) -> np.ndarray:
+    """The vector v as a finite (3,) float array (and not zero); else a ValueError naming the parameter."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or (nonzero and not np.any(a != 0)):
+        raise ValueError(f"collisions: {name} must be 3 finite numbers{', not all 0' if nonzero else ''}, "
+                         f"got {v!r}")
+    return a
+
+
 def probe_kink(tr: TrackData, t0: float, dv: np.ndarray, *, fps: float, half_width: float = 1.0,
-               window: float = 10.0, min_frames: int = 8) -> tuple[float, float, float]:
+               window: float = _KINK_WINDOW, min_frames: int = _KINK_MIN_FRAMES) -> tuple[float, float, float]:
     """Test a track for a kink of a given direction near a time: the velocity change a partner predicts.
 
     The measured centres strictly between the track's knots next to t0 (at most `window` frames away) are
@@ -338,20 +383,29 @@ def probe_kink(tr: TrackData, t0: float, dv: np.ndarray, *, fps: float, half_wid
     dv : (3,) float ndarray
         Predicted velocity change of this track, m/s.
     fps : float
+        Frames per second (> 0).
     half_width, window : float
-        Frames.
+        Frames (≥ 0, > 0).
     min_frames : int
-        Fewest measured frames in the window.
+        Fewest measured frames in the window (≥ 5).
 
     Returns
     -------
     z, s, tau : float
         s over its standard error, the amplitude (1: the predicted velocity change), and the kink time;
-        (0, 0, t0) when the window holds too few frames.
+        (0, 0, t0) when the window holds too few frames, a knot lies at t0, or dv is zero.
+
+    Raises
+    ------
+    ValueError, TypeError
+        A bad argument, named.
     """
-    g = np.asarray(dv, dtype=np.float64) / fps / tr.noise
+    _check_kink_test("tr", tr, fps=fps, window=window, min_frames=min_frames)
+    t0 = _real("t0", t0, low=-math.inf)
+    _real("half_width", half_width, strict=False)
+    g = _vector3("dv", dv, nonzero=False) / fps / tr.noise
     gg = float(g @ g)
-    best = (0.0, 0.0, float(t0))
+    best = (0.0, 0.0, t0)
     if gg <= 0:
         return best
     for tau, hy, hh in _hinges(tr, t0, half_width, window, min_frames):
@@ -362,34 +416,56 @@ def probe_kink(tr: TrackData, t0: float, dv: np.ndarray, *, fps: float, half_wid
     return best
 
 
-def _hinges(tr: TrackData, t0: float, half_width: float, window: float, min_frames: int):
-    """The kinks `probe_kink` and `_free_kink` try: for τ on a 0.25-frame grid within t0 ± half_width, τ, the
-    hinge (t − τ)₊ made orthogonal to a line (ht) applied to the measured centres in noise units (ht · Y: ht is
-    orthogonal to the lines, so Y needs no projection) and ‖ht‖²; the centres are those strictly between the
-    track's knots next to t0, at most `window` frames away (none when fewer than `min_frames`).
+def _window(tr: TrackData, centre: float, window: float, min_frames: int, cuts=()):
+    """The measured centres a kink test at `centre` fits: (ts (m,) frames, Y (m, 3) in noise units) on the
+    frames strictly between the cuts next to centre (the track's knots and `cuts`, times in frames; a cut at
+    centre leaves nothing) and at most `window` frames from it; None with fewer than `min_frames`.
     """
-    ok = np.all(np.isfinite(tr.observed), axis=1)
-    left = max([k for k in tr.knots if k < t0], default=-np.inf)
-    right = min([k for k in tr.knots if k > t0], default=np.inf)
+    cut = np.concatenate([np.asarray(tr.knots, dtype=np.float64).ravel(), np.asarray(cuts, dtype=np.float64).ravel()])
+    left = np.max(cut[cut <= centre], initial=-np.inf)
+    right = np.min(cut[cut >= centre], initial=np.inf)
     f = tr.frames.astype(np.float64)
-    sel = ok & (f > max(left, t0 - window)) & (f < min(right, t0 + window))
+    sel = (np.all(np.isfinite(tr.observed), axis=1) & (f > max(left, centre - window))
+           & (f < min(right, centre + window)))
     if sel.sum() < min_frames:
+        return None
+    return f[sel], tr.observed[sel] / tr.noise
+
+
+def _hinge(ts: np.ndarray, Y: np.ndarray, tau: float):
+    """The hinge (t − τ)₊ on the frames ts made orthogonal to a line (ht, in closed form), applied to Y:
+    (ht · Y (3,), ‖ht‖²); None when ‖ht‖² ≤ 1e-12 (τ outside the frames). ht is orthogonal to the lines, so
+    Y needs no projection.
+    """
+    u = ts - tau
+    h = np.maximum(u, 0.0)
+    n = len(u)
+    su, suu, sh, suh = u.sum(), u @ u, h.sum(), u @ h
+    b1 = (n * suh - su * sh) / (n * suu - su * su)
+    b0 = (sh - b1 * su) / n
+    ht = h - b0 - b1 * u
+    hh = float(ht @ ht)
+    if hh <= 1e-12:
+        return None
+    return ht @ Y, hh
+
+
+def _hinges(tr: TrackData, t0: float, half_width: float, window: float, min_frames: int):
+    """The kinks `probe_kink` and `_free_kink` try: for τ on a 0.25-frame grid within t0 ± half_width (and two
+    frames inside the window), τ, ht · Y and ‖ht‖² (`_hinge`) on the window around t0 (`_window`).
+    """
+    w = _window(tr, t0, window, min_frames)
+    if w is None:
         return
-    ts = f[sel]
-    Y = tr.observed[sel] / tr.noise
+    ts, Y = w
     for tau in np.arange(max(t0 - half_width, ts[2]), min(t0 + half_width, ts[-3]) + 1e-9, 0.25):
-        u = ts - tau
-        h = np.maximum(u, 0.0)
-        A = np.column_stack([np.ones_like(u), u])
-        ht = h - A @ np.linalg.solve(A.T @ A, A.T @ h)
-        hh = float(ht @ ht)
-        if hh <= 1e-12:
-            continue
-        yield float(tau), ht @ Y, hh
+        hz = _hinge(ts, Y, float(tau))
+        if hz is not None:
+            yield float(tau), hz[0], hz[1]
 
 
-def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0, window: float = 10.0,
-               min_frames: int = 8) -> tuple[float, np.ndarray, float]:
+def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0, window: float = _KINK_WINDOW,
+               min_frames: int = _KINK_MIN_FRAMES) -> tuple[float, np.ndarray, float]:
     """`probe_kink` without a predicted direction: the largest χ² gain (noise units, 3 degrees of freedom) of
     a kink of free 3D velocity change at τ within t0 ± half_width, that velocity change (m/s) and τ.
     """
@@ -401,84 +477,95 @@ def _free_kink(tr: TrackData, t0: float, *, fps: float, half_width: float = 1.0,
     return best
 
 
-def _hinge_at(tr: TrackData, tau: float, window: float, min_frames: int):
-    """The hinge (t − τ)₊ made orthogonal to a line, applied to the measured centres in noise units, and its
-    squared norm: (ht · Y (3,), ‖ht‖²) on the measured frames strictly between the knots next to τ, at most
-    `window` frames away, with τ inside (two frames on each side); None with fewer than `min_frames`.
+def _hinge_at(tr: TrackData, tau: float, window: float, min_frames: int, cuts=()):
+    """The hinge at τ on the window around τ (`_window`, `_hinge`), with τ two frames inside it: (ht · Y (3,),
+    ‖ht‖²) or None. The slow reference of `_hinge_stats`.
     """
-    f = tr.frames.astype(np.float64)
-    left = max([k for k in tr.knots if k < tau], default=-np.inf)
-    right = min([k for k in tr.knots if k > tau], default=np.inf)
-    sel = np.all(np.isfinite(tr.observed), axis=1) & (f > max(left, tau - window)) & (f < min(right, tau + window))
-    if sel.sum() < min_frames:
+    w = _window(tr, tau, window, min_frames, cuts)
+    if w is None:
         return None
-    ts = f[sel]
+    ts, Y = w
     if not ts[2] <= tau <= ts[-3]:
         return None
-    u = ts - tau
-    h = np.maximum(u, 0.0)
-    su, suu, sh, suh = u.sum(), u @ u, h.sum(), u @ h
-    n = len(u)
-    det = n * suu - su * su
-    b1 = (n * suh - su * sh) / det
-    b0 = (sh - b1 * su) / n
-    ht = h - b0 - b1 * u
-    hh = float(ht @ ht)
-    if hh <= 1e-12:
-        return None
-    return ht @ (tr.observed[sel] / tr.noise), hh
+    return _hinge(ts, Y, tau)
+
+
+def _pair_z(nrm: np.ndarray, hy_a: np.ndarray, hh_a: np.ndarray, hy_b: np.ndarray, hh_b: np.ndarray,
+            scale_a: np.ndarray, scale_b: np.ndarray):
+    """The joint impulse test of `pair_impulse` from each rod's hinge sums, vectorised: nrm (m, 3) the unit
+    normal from b to a, hy (m, 3) and hh (m,) per rod (`_hinge_stats`), scale (m, 3) = mass · fps · noise per
+    rod. Returns z, s, z_a, z_b (m,) and ok (m,) (zeros where a rod's ‖g‖² ‖ht‖² is 0).
+    """
+    ga, gb = nrm / scale_a, -nrm / scale_b
+    nu_a, nu_b = np.sum(ga * hy_a, axis=-1), np.sum(gb * hy_b, axis=-1)
+    de_a, de_b = np.sum(ga * ga, axis=-1) * hh_a, np.sum(gb * gb, axis=-1) * hh_b
+    ok = (de_a > 0) & (de_b > 0)
+    de_a, de_b = np.where(ok, de_a, 1.0), np.where(ok, de_b, 1.0)
+    nu, de = nu_a + nu_b, de_a + de_b
+    z = np.where(ok, nu / np.sqrt(de), 0.0)
+    s = np.where(ok, nu / de, 0.0)
+    return z, s, np.where(ok, nu_a / np.sqrt(de_a), 0.0), np.where(ok, nu_b / np.sqrt(de_b), 0.0), ok
 
 
 def pair_impulse(a: TrackData, b: TrackData, tau: float, normal: np.ndarray, mass_a: float, mass_b: float, *,
-                 fps: float, window: float = 10.0, min_frames: int = 8) -> tuple[float, float, float, float]:
+                 fps: float, window: float = _KINK_WINDOW, min_frames: int = _KINK_MIN_FRAMES,
+                 cuts_a: np.ndarray = (), cuts_b: np.ndarray = ()) -> tuple[float, float, float, float]:
     """Test two tracks for one impulse between them at a given time: a collision neither fit found.
 
-    Both rods' measured centres strictly between their knots next to τ (at most `window` frames away) are
-    fitted, in noise units, by a line per axis and rod plus the velocity changes s n / m_a (rod a) and
-    −s n / m_b (rod b) from τ on: one amplitude s (the impulse, kg m/s; s > 0 pushes the rods apart when n
-    points from b to a).
+    Both rods' measured centres strictly between their knots (and `cuts_a` / `cuts_b`) next to τ, at most
+    `window` frames away, are fitted, in noise units, by a line per axis and rod plus the velocity changes
+    s n / m_a (rod a) and −s n / m_b (rod b) from τ on: one amplitude s (the impulse, kg m/s; s > 0 pushes the
+    rods apart, n pointing from b to a).
 
     Parameters
     ----------
     a, b : TrackData
+        The two tracks (measured centres ``observed``, ``noise``, ``knots``); n points from b to a.
     tau : float
         Kink time, frames.
     normal : (3,) float ndarray
-        Unit contact normal from b to a.
+        Contact normal from b to a (normalised here; not zero).
     mass_a, mass_b : float
-        kg.
+        kg (> 0).
     fps : float
+        Frames per second (> 0): the velocity change of an impulse is per frame s n / (m fps).
     window : float
-        Frames.
+        Frames (> 0); the pair scan uses 10 and, for its local check, 6.
     min_frames : int
-        Fewest measured frames of each rod in the window.
+        Fewest measured frames of each rod in its window (≥ 5).
+    cuts_a, cuts_b : (K,) float ndarray, optional
+        Further times (frames) that end rod a's / b's window like its knots: its events without a knot (a
+        probe's row, an ω-only event), so that the window does not reach across another collision.
 
     Returns
     -------
     z, s, z_a, z_b : float
         s over its standard error, s, and the z of the same direction on each rod's data alone (the split
-        χ², z_a² + z_b² − z², is 1-dof χ² distributed when both rods show the one impulse); zeros when a rod
-        has too few frames.
+        χ², z_a² + z_b² − z², is 1-dof χ² distributed when both rods show the one impulse); all zeros when a
+        rod has fewer than `min_frames` measured frames in its window, when τ is not two measured frames
+        inside a rod's window, when a knot or cut lies at τ, or when a rod's hinge vanishes (‖ht‖² ≈ 0).
+
+    Raises
+    ------
+    ValueError, TypeError
+        A bad argument, named (masses, fps, window ≤ 0, min_frames < 5, a normal that is not 3 finite
+        numbers or is zero, a track's noise not 3 positive numbers).
     """
-    n = np.asarray(normal, dtype=np.float64)
-    num = den = 0.0
-    parts = []
-    for tr, sgn, m in ((a, 1.0, mass_a), (b, -1.0, mass_b)):
-        hz = _hinge_at(tr, tau, window, min_frames)
-        if hz is None:
-            return 0.0, 0.0, 0.0, 0.0
-        hy, hh = hz
-        g = sgn * n / (m * fps * tr.noise)
-        nu, de = float(g @ hy), float(g @ g) * hh
-        if de <= 0:
-            return 0.0, 0.0, 0.0, 0.0
-        num += nu
-        den += de
-        parts.append(nu / math.sqrt(de))
-    return num / math.sqrt(den), num / den, parts[0], parts[1]
+    _check_kink_test("a", a, fps=fps, window=window, min_frames=min_frames)
+    _check_kink_test("b", b, fps=fps, window=window, min_frames=min_frames)
+    tau = _real("tau", tau, low=-math.inf)
+    n = _vector3("normal", normal, nonzero=True)
+    n = n / np.linalg.norm(n)
+    mass_a, mass_b = _real("mass_a", mass_a), _real("mass_b", mass_b)
+    hza = _hinge_at(a, tau, window, min_frames, cuts_a)
+    hzb = _hinge_at(b, tau, window, min_frames, cuts_b)
+    if hza is None or hzb is None:
+        return 0.0, 0.0, 0.0, 0.0
+    z, s, za, zb, _ = _pair_z(n, hza[0], hza[1], hzb[0], hzb[1], mass_a * fps * a.noise, mass_b * fps * b.noise)
+    return float(z), float(s), float(za), float(zb)
 
 
-def _hinge_stats(tr: TrackData, taus: np.ndarray, window: float, min_frames: int
+def _hinge_stats(tr: TrackData, taus: np.ndarray, window: float, min_frames: int, cuts=()
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`_hinge_at` for many τ at once, from prefix sums: (ht · Y (m, 3), ‖ht‖² (m,), valid (m,))."""
     ok = np.all(np.isfinite(tr.observed), axis=1)
@@ -492,11 +579,12 @@ def _hinge_stats(tr: TrackData, taus: np.ndarray, window: float, min_frames: int
     y = tr.observed[ok] / tr.noise
     y = y - y.mean(axis=0)
     tau = np.asarray(taus, dtype=np.float64) - t0
-    kn = np.sort(np.asarray(tr.knots, dtype=np.float64)) - t0
+    kn = np.sort(np.concatenate([np.asarray(tr.knots, dtype=np.float64).ravel(),
+                                 np.asarray(cuts, dtype=np.float64).ravel()])) - t0
     if len(kn):
-        k = np.searchsorted(kn, tau, side="left")             # knots < τ: kn[:k]
+        k = np.searchsorted(kn, tau, side="right")            # cuts ≤ τ: kn[:k]
         left = np.where(k > 0, kn[np.maximum(k - 1, 0)], -np.inf)
-        k = np.searchsorted(kn, tau, side="right")            # knots > τ: kn[k:]
+        k = np.searchsorted(kn, tau, side="left")             # cuts ≥ τ: kn[k:]
         right = np.where(k < len(kn), kn[np.minimum(k, len(kn) - 1)], np.inf)
     else:
         left = np.full(m, -np.inf)
@@ -504,7 +592,7 @@ def _hinge_stats(tr: TrackData, taus: np.ndarray, window: float, min_frames: int
     lo = np.searchsorted(t, np.maximum(left, tau - window), side="right")
     hi = np.searchsorted(t, np.minimum(right, tau + window), side="left")
     n = hi - lo
-    valid = n >= min_frames
+    valid = n >= max(min_frames, 5)
     valid[valid] = (t[lo[valid] + 2] <= tau[valid]) & (t[hi[valid] - 3] >= tau[valid])
     if not valid.any():
         return hy, hh, valid
@@ -531,33 +619,100 @@ def _hinge_stats(tr: TrackData, taus: np.ndarray, window: float, min_frames: int
     return hy, hh, valid
 
 
-def _pair_scan(prm: CollisionParams, experiment: Experiment, tracks: Mapping[int, TrackData],
-               busy: Mapping[int, np.ndarray]) -> list[tuple[int, int, float]]:
-    """The joint pair-impulse scan (`CollisionParams.pair_scan_z`): (a, b, τ) per collision found.
+class _Grid(NamedTuple):
+    """Fitted centres and axes of all tracks on one frame grid (NaN outside a track), with each track's rod."""
+
+    ids: np.ndarray        # (T,) track ids, sorted
+    f0: int                # frame of grid column 0
+    C: np.ndarray          # (T, F, 3) fitted centre, m
+    U: np.ndarray          # (T, F, 3) fitted axis
+    hs: np.ndarray         # (T,) half length of the axis segment, m
+    dia: np.ndarray        # (T,) diameter, m
+    mass: np.ndarray       # (T,) kg
+    noise: np.ndarray      # (T, 3) centre noise, m
+
+
+def _track_grid(tracks: Mapping[int, TrackData], experiment: Experiment) -> _Grid:
+    """`_Grid` of the tracks (built once per `classify_events` call)."""
+    ids = np.array(sorted(tracks), dtype=np.int64)
+    f0 = min(int(tracks[i].frames[0]) for i in ids)
+    f1 = max(int(tracks[i].frames[-1]) for i in ids)
+    C = np.full((len(ids), f1 - f0 + 2, 3), np.nan)
+    U = np.full_like(C, np.nan)
+    for r, i in enumerate(ids):
+        tr = tracks[int(i)]
+        C[r, tr.frames - f0] = tr.center
+        U[r, tr.frames - f0] = tr.axis
+    ell, dia, mass = _rod_properties(experiment, np.array([tracks[int(i)].rodtype for i in ids]))
+    noise = np.array([tracks[int(i)].noise for i in ids], dtype=np.float64).reshape(-1, 3)
+    return _Grid(ids, f0, C, U, (ell - dia) / 2, dia, mass, noise)
+
+
+def _segments_at(g: _Grid, rows: np.ndarray, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres and unit axes of the grid's rows at sub-frame times t (linear between frames; rows (m,), t (m,)
+    or a scalar): (c (m, 3), u (m, 3), ok (m,)); ok is False off the grid, next to a missing frame, or where
+    consecutive axes (nearly) cancel.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    x = np.broadcast_to(np.asarray(t, dtype=np.float64) - g.f0, rows.shape)
+    i0 = np.floor(x).astype(np.int64)
+    ok = (i0 >= 0) & (i0 + 1 < g.C.shape[1])
+    i0 = np.where(ok, i0, 0)
+    al = (x - i0)[:, None]
+    c = (1 - al) * g.C[rows, i0] + al * g.C[rows, i0 + 1]
+    u = (1 - al) * g.U[rows, i0] + al * g.U[rows, i0 + 1]
+    nu = np.linalg.norm(u, axis=1)
+    ok &= np.all(np.isfinite(c), axis=1) & np.isfinite(nu) & (nu > 1e-9)
+    return c, u / np.maximum(nu, 1e-300)[:, None], ok
+
+
+def _contact(ca, ua, hs_a, dia_a, cb, ub, hs_b, dia_b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface gap (m,), unit normal from rod b to rod a (m, 3; 0 where the axes meet) and axis distance (m,)
+    of rods a and b (centres c (m, 3), unit axes u (m, 3), half segment lengths hs and diameters (m,), m).
+    """
+    q1, q2 = closest_points(ca - hs_a[:, None] * ua, ca + hs_a[:, None] * ua, cb - hs_b[:, None] * ub,
+                            cb + hs_b[:, None] * ub)
+    d = np.linalg.norm(q1 - q2, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nrm = np.where(d[:, None] > 0, (q1 - q2) / d[:, None], 0.0)
+    return d - (dia_a + dia_b) / 2, nrm, d
+
+
+def _near(times: np.ndarray, t, tol: float) -> np.ndarray:
+    """Whether each t lies within tol of one of the sorted `times` (bool, the shape of t)."""
+    t = np.asarray(t, dtype=np.float64)
+    if not len(times):
+        return np.zeros(t.shape, bool)
+    k = np.searchsorted(times, t)
+    d = np.minimum(np.abs(t - times[np.maximum(k - 1, 0)]), np.abs(times[np.minimum(k, len(times) - 1)] - t))
+    return d <= tol
+
+
+def _pair_scan(prm: CollisionParams, experiment: Experiment, tracks: Mapping[int, TrackData] | None,
+               busy: Mapping[int, np.ndarray], grid: _Grid | None = None) -> list[tuple[int, int, float]]:
+    """The joint pair-impulse scan (`CollisionParams.pair_scan_z`): (a, b, τ) per collision found ([] when
+    the scan is off or there are fewer than two tracks).
 
     The contacts are searched on the frame grid of the fitted centres and axes (surface gap ≤
-    `complete_contact_tol`), away from both rods' events and rows (`busy`: frames per track, ± `time_tol`);
-    each run of such frames of a pair is scanned for the impulse of `pair_impulse` at τ on a 0.25-frame grid
-    from half a frame before its first to half a frame after its last frame (the normal from the fitted
-    centres and axes at τ); the best τ is kept when z ≥ `pair_scan_z`, the split χ² ≤ `pair_scan_split`, the
-    gap at τ ≤ `contact_tol` and the ±6-frame z ≥ `pair_scan_local_z`. Candidates are taken best first, one
+    `complete_contact_tol`) on frames farther than `time_tol` from both rods' events and rows (`busy`: times
+    per track id, frames); each run of such frames of a pair is scanned for the impulse of `pair_impulse` at τ
+    on a 0.25-frame grid from half a frame before its first to half a frame after its last frame, τ farther
+    than `time_tol` from both rods' busy times too (the normal from the fitted centres and axes at τ). Each
+    rod's fit windows end at its knots and its busy times (a kink without a knot is not seen from both sides).
+    The best τ of a run is kept when z ≥ `pair_scan_z`, the split χ² ≤ `pair_scan_split`, the gap at τ ≤
+    `contact_tol` and the ±`_LOCAL_WINDOW`-frame z ≥ `pair_scan_local_z`. Candidates are taken best first, one
     per rod within `time_tol`. Vectorised over the (run, τ) grid (`_hinge_stats`).
     """
-    ids, f0, C, U = _track_grid(tracks)
-    nt, nf = C.shape[:2]
-    if nt < 2:
+    if prm.pair_scan_z <= 0 or tracks is None or len(tracks) < 2:
         return []
-    ell, dia, mass = _rod_properties(experiment, np.array([tracks[int(i)].rodtype for i in ids]))
-    hs = (ell - dia) / 2
+    g = grid if grid is not None else _track_grid(tracks, experiment)
+    ids, f0, C, U, hs, dia = g.ids, g.f0, g.C, g.U, g.hs, g.dia
+    nt, nf = C.shape[:2]
     fr = np.arange(nf, dtype=np.float64) + f0
-    free = np.ones((nt, nf), bool)
-    for r, i in enumerate(ids):
-        bf = np.sort(np.asarray(busy.get(int(i), ()), dtype=np.float64))
-        if len(bf):
-            k = np.searchsorted(bf, fr)
-            near = np.minimum(np.abs(fr - bf[np.maximum(k - 1, 0)]), np.abs(bf[np.minimum(k, len(bf) - 1)] - fr))
-            free[r] = near > prm.time_tol
-    free &= np.all(np.isfinite(C), axis=2) & np.all(np.isfinite(U), axis=2)
+    bz = [np.sort(np.asarray(busy.get(int(i), ()), dtype=np.float64).ravel()) for i in ids]
+    free = np.all(np.isfinite(C), axis=2) & np.all(np.isfinite(U), axis=2)
+    for r in range(nt):
+        free[r] &= ~_near(bz[r], fr, prm.time_tol)
     tol = prm.complete_contact_tol
     # contacts: pairs (ra < rb) and frames with the centres within reach, then the segments' gap
     pa, pb, pf = [], [], []
@@ -572,9 +727,7 @@ def _pair_scan(prm: CollisionParams, experiment: Experiment, tracks: Mapping[int
     pa, pb, pf = np.concatenate(pa), np.concatenate(pb), np.concatenate(pf)
     if not len(pa):
         return []
-    c1, c2 = closest_points(C[pa, pf] - hs[pa, None] * U[pa, pf], C[pa, pf] + hs[pa, None] * U[pa, pf],
-                            C[pb, pf] - hs[pb, None] * U[pb, pf], C[pb, pf] + hs[pb, None] * U[pb, pf])
-    touch = np.linalg.norm(c1 - c2, axis=1) - (dia[pa] + dia[pb]) / 2 <= tol
+    touch = _contact(C[pa, pf], U[pa, pf], hs[pa], dia[pa], C[pb, pf], U[pb, pf], hs[pb], dia[pb])[0] <= tol
     pa, pb, pf = pa[touch], pb[touch], pf[touch]
     if not len(pa):
         return []
@@ -588,53 +741,43 @@ def _pair_scan(prm: CollisionParams, experiment: Experiment, tracks: Mapping[int
     step = np.arange(len(run)) - np.repeat(np.cumsum(nst) - nst, nst)
     ra, rb = pa[starts][run], pb[starts][run]
     tau = fr[pf[starts]][run] - 0.5 + 0.25 * step
-    x = tau - f0
-    i0 = np.floor(x).astype(np.int64)
-    inside = (i0 >= 0) & (i0 + 1 < nf)
-    run, ra, rb, tau, i0, x = run[inside], ra[inside], rb[inside], tau[inside], i0[inside], x[inside]
-    al = (x - i0)[:, None]
-    ca, cb = (1 - al) * C[ra, i0] + al * C[ra, i0 + 1], (1 - al) * C[rb, i0] + al * C[rb, i0 + 1]
-    ua, ub = (1 - al) * U[ra, i0] + al * U[ra, i0 + 1], (1 - al) * U[rb, i0] + al * U[rb, i0 + 1]
-    fin = np.all(np.isfinite(ca) & np.isfinite(cb) & np.isfinite(ua) & np.isfinite(ub), axis=1)
-    run, ra, rb, tau, ca, cb, ua, ub = run[fin], ra[fin], rb[fin], tau[fin], ca[fin], cb[fin], ua[fin], ub[fin]
-    ua = ua / np.linalg.norm(ua, axis=1, keepdims=True)
-    ub = ub / np.linalg.norm(ub, axis=1, keepdims=True)
-    q1, q2 = closest_points(ca - hs[ra, None] * ua, ca + hs[ra, None] * ua, cb - hs[rb, None] * ub,
-                            cb + hs[rb, None] * ub)
-    dd = np.linalg.norm(q1 - q2, axis=1)
+    # no τ within time_tol of either rod's events and rows (the padding reaches half a frame past the runs)
+    keep = np.ones(len(tau), bool)
+    for r in np.unique(np.concatenate([ra, rb])):
+        sel = (ra == r) | (rb == r)
+        keep[sel] &= ~_near(bz[r], tau[sel], prm.time_tol)
+    ca, ua, oka = _segments_at(g, ra, tau)
+    cb, ub, okb = _segments_at(g, rb, tau)
+    keep &= oka & okb
+    run, ra, rb, tau, ca, ua, cb, ub = (v[keep] for v in (run, ra, rb, tau, ca, ua, cb, ub))
+    gap, nrm, dd = _contact(ca, ua, hs[ra], dia[ra], cb, ub, hs[rb], dia[rb])
     sep = dd > 1e-9
-    run, ra, rb, tau, q1, q2, dd = run[sep], ra[sep], rb[sep], tau[sep], q1[sep], q2[sep], dd[sep]
-    nrm = (q1 - q2) / dd[:, None]
-    # the hinge sums of each rod at its τ values
+    run, ra, rb, tau, gap, nrm = run[sep], ra[sep], rb[sep], tau[sep], gap[sep], nrm[sep]
+    if not len(tau):
+        return []
+    # the hinge sums of each rod at its τ values, its windows cut at its knots and busy times
     hyA, hhA, okA = np.zeros((len(tau), 3)), np.zeros(len(tau)), np.zeros(len(tau), bool)
     hyB, hhB, okB = np.zeros_like(hyA), np.zeros_like(hhA), np.zeros_like(okA)
     for r in np.unique(np.concatenate([ra, rb])):
         tr = tracks[int(ids[r])]
         for sel, hy_, hh_, ok_ in ((ra == r, hyA, hhA, okA), (rb == r, hyB, hhB, okB)):
             if sel.any():
-                hy_[sel], hh_[sel], ok_[sel] = _hinge_stats(tr, tau[sel], 10.0, 8)
-    noise = np.array([tracks[int(i)].noise for i in ids])
-    gA = nrm / (mass[ra, None] * experiment.fps * noise[ra])
-    gB = -nrm / (mass[rb, None] * experiment.fps * noise[rb])
-    nuA, nuB = np.sum(gA * hyA, axis=1), np.sum(gB * hyB, axis=1)
-    deA, deB = np.sum(gA * gA, axis=1) * hhA, np.sum(gB * gB, axis=1) * hhB
-    ok = okA & okB & (deA > 0) & (deB > 0)
-    z = np.where(ok, (nuA + nuB) / np.sqrt(np.where(ok, deA + deB, 1.0)), -np.inf)
-    if not len(z):
-        return []
+                hy_[sel], hh_[sel], ok_[sel] = _hinge_stats(tr, tau[sel], _KINK_WINDOW, _KINK_MIN_FRAMES, bz[r])
+    fps = experiment.fps
+    z, _, za, zb, ok = _pair_z(nrm, hyA, hhA, hyB, hhB, g.mass[ra, None] * fps * g.noise[ra],
+                               g.mass[rb, None] * fps * g.noise[rb])
+    z = np.where(ok & okA & okB, z, -np.inf)
     # the best τ of each run
     o = np.lexsort((-z, run))
     first = o[np.concatenate([[True], np.diff(run[o]) != 0])]
     cands = []
     for q in first[z[first] >= prm.pair_scan_z]:
         a, b = int(ra[q]), int(rb[q])
-        za, zb = nuA[q] / math.sqrt(deA[q]), nuB[q] / math.sqrt(deB[q])
-        gap = dd[q] - (dia[a] + dia[b]) / 2
-        if gap > prm.contact_tol or za * za + zb * zb - z[q] * z[q] > prm.pair_scan_split:
+        if gap[q] > prm.contact_tol or za[q] * za[q] + zb[q] * zb[q] - z[q] * z[q] > prm.pair_scan_split:
             continue
         ta, tb = tracks[int(ids[a])], tracks[int(ids[b])]
-        if pair_impulse(ta, tb, float(tau[q]), nrm[q], mass[a], mass[b], fps=experiment.fps,
-                        window=6.0)[0] < prm.pair_scan_local_z:
+        if pair_impulse(ta, tb, float(tau[q]), nrm[q], g.mass[a], g.mass[b], fps=fps, window=_LOCAL_WINDOW,
+                        cuts_a=bz[a], cuts_b=bz[b])[0] < prm.pair_scan_local_z:
             continue
         cands.append((float(z[q]), int(ids[a]), int(ids[b]), float(tau[q])))
     cands.sort(key=lambda c: -c[0])
@@ -647,20 +790,6 @@ def _pair_scan(prm: CollisionParams, experiment: Experiment, tracks: Mapping[int
         taken.setdefault(b_id, []).append(t_)
         out.append((a_id, b_id, t_))
     return out
-
-
-def _track_grid(tracks: Mapping[int, TrackData]):
-    """Fitted centres and axes of all tracks on one frame grid (NaN outside a track)."""
-    ids = np.array(sorted(tracks), dtype=np.int64)
-    f0 = min(int(tracks[i].frames[0]) for i in ids)
-    f1 = max(int(tracks[i].frames[-1]) for i in ids)
-    C = np.full((len(ids), f1 - f0 + 2, 3), np.nan)
-    U = np.full_like(C, np.nan)
-    for r, i in enumerate(ids):
-        tr = tracks[int(i)]
-        C[r, tr.frames - f0] = tr.center
-        U[r, tr.frames - f0] = tr.axis
-    return ids, f0, C, U
 
 
 def classify_events(events: Table, experiment: Experiment, *, params: CollisionParams | None = None,
@@ -693,17 +822,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     prm = params or CollisionParams()
     _check_events(events)
     n = len(events)
-    if n == 0:
-        rows = (_pair_scan(prm, experiment, tracks, {})
-                if prm.pair_scan_z > 0 and tracks is not None and len(tracks) > 1 else [])
-        if not rows:
-            return Table.empty("collisions")
-        sc = sorted([(a, t, b) for a, b, t in rows] + [(b, t, a) for a, b, t in rows])
-        fr = np.array([r[1] for r in sc], dtype=np.float64)
-        return Table({"time": (fr - experiment.cooling_start_frame) / experiment.fps, "frame": fr,
-                      "particle": np.array([r[0] for r in sc], np.int32),
-                      "kind": np.full(len(sc), KIND_PARTICLE, np.int8),
-                      "partner": np.array([r[2] for r in sc], np.int32)})
+    grid = _track_grid(tracks, experiment) if tracks else None
     order = np.lexsort((events["frame"], events["particle"]))
     ev = events.select(order)
     part = np.asarray(ev["particle"], dtype=np.int64)
@@ -854,26 +973,26 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
             far_pair[b] = g_ > prm.contact_tol
             comp_i.append(a)
             comp_p.append(part[b])
-    probe_rows = _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg,
-                                 np.flatnonzero((kind == KIND_PARTICLE) & ~paired))
+    ev_frames = {int(p): frame[part == p] for p in np.unique(part)}     # sorted: events by particle, frame
+    probe_rows = _probe_partners(prm, experiment, tracks, grid, ev_frames, part, frame, dv, cen, ax, mass, dia,
+                                 half_seg, np.flatnonzero((kind == KIND_PARTICLE) & ~paired))
     for b, a_id, tau in probe_rows:
         partner[b] = a_id
         paired[b] = True
     if prm.wall_probe_gain > 0:
-        wall_rows = _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg,
-                                    np.flatnonzero(kind == KIND_WALL), free=True)
+        wall_rows = _probe_partners(prm, experiment, tracks, grid, ev_frames, part, frame, dv, cen, ax, mass, dia,
+                                    half_seg, np.flatnonzero(kind == KIND_WALL), free=True)
         for b, a_id, tau in wall_rows:
             comp_i.append(int(b))
             comp_p.append(a_id)
         probe_rows = probe_rows + wall_rows
     # ---- joint pair-impulse scan: two tracks at contact where neither has an event or a row
+    busy = dict(ev_frames)
+    for b, a_id, tau in probe_rows:
+        busy[a_id] = np.append(busy.get(a_id, np.zeros(0)), tau)
     scan_rows = []
-    if prm.pair_scan_z > 0 and tracks is not None and len(tracks) > 1:
-        busy = {int(p): frame[part == p] for p in np.unique(part)}
-        for b, a_id, tau in probe_rows:
-            busy[a_id] = np.append(busy.get(a_id, np.zeros(0)), tau)
-        for a_id, b_id, tau in _pair_scan(prm, experiment, tracks, busy):
-            scan_rows += [(a_id, tau, b_id), (b_id, tau, a_id)]
+    for a_id, b_id, tau in _pair_scan(prm, experiment, tracks, busy, grid):
+        scan_rows += [(a_id, tau, b_id), (b_id, tau, a_id)]
 
     # ---- a rod hit by a tracked rod while it touches a wall: the wall event too (the velocity change is the
     # sum of both impulses, so only its sign along the wall normal is asked for)
@@ -928,47 +1047,37 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     return Table(cols)
 
 
-def _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia, half_seg, lone, free=False):
+def _probe_partners(prm, experiment, tracks, grid, ev_frames, part, frame, dv, cen, ax, mass, dia, half_seg, lone,
+                    free=False):
     """Partner completion on the tracks: for each event in `lone` (particle, no partner), the rod at contact
     (at the event time, fitted centre and axis) from which the event's rod is pushed away, that has no event
     within time_tol, and whose measured centre shows a kink along −m Δv / m_rod with z ≥ probe_z and an
     amplitude within [1/probe_ratio, probe_ratio] of the prediction (`probe_kink`; the best z per event).
-    Returns (event index, track id, kink time) per completed event.
+    With ``free``, the wall probe (`_free_kink`). `grid` is the tracks' `_Grid`, `ev_frames` the sorted event
+    times per track id. Returns (event index, track id, kink time) per completed event.
     """
-    if tracks is None or not len(tracks) or prm.probe_z <= 0 or not len(lone):
+    if grid is None or prm.probe_z <= 0 or not len(lone):
         return []
-    ids, f0, C, U = _track_grid(tracks)
-    ev_frames = {int(p): np.sort(frame[part == p]) for p in np.unique(part)}
-    ell_t, dia_t, mass_t = _rod_properties(experiment, np.array([tracks[int(i)].rodtype for i in ids]))
-    hs_t = (ell_t - dia_t) / 2
+    ids = grid.ids
+    rows = np.arange(len(ids))
+    noisy = np.all(np.isfinite(grid.noise) & (grid.noise > 0), axis=1)    # short tracks have no noise level
     out = []
     for b in lone:
         tb = frame[b]
-        x = tb - f0
-        i0 = int(math.floor(x))
-        if i0 < 0 or i0 + 1 >= C.shape[1]:
-            continue
-        al = x - i0
-        ca = (1 - al) * C[:, i0] + al * C[:, i0 + 1]
-        ua = (1 - al) * U[:, i0] + al * U[:, i0 + 1]
-        ok = np.all(np.isfinite(ca), axis=1) & np.all(np.isfinite(ua), axis=1) & (ids != part[b])
+        ca, ua, ok = _segments_at(grid, rows, tb)
+        ok &= noisy & (ids != part[b])
         if not ok.any():
             continue
         r = np.flatnonzero(ok)
-        ua_ = ua[r] / np.linalg.norm(ua[r], axis=1, keepdims=True)
-        c1, c2 = closest_points(ca[r] - hs_t[r, None] * ua_, ca[r] + hs_t[r, None] * ua_,
-                                (cen[b] - half_seg[b] * ax[b])[None], (cen[b] + half_seg[b] * ax[b])[None])
-        d = np.linalg.norm(c1 - c2, axis=1)
-        gap = d - (dia_t[r] + dia[b]) / 2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            nab = np.where(d[:, None] > 0, (c2 - c1) / d[:, None], 0.0)      # from the track's rod to b's
+        gap, nrm, _ = _contact(ca[r], ua[r], grid.hs[r], grid.dia[r], cen[b][None], ax[b][None],
+                               np.full(len(r), half_seg[b]), np.full(len(r), dia[b]))
+        nab = -nrm                                                        # from the track's rod to b's
         dvb = float(np.linalg.norm(dv[b]))
         away = nab @ dv[b] >= prm.push_cos * dvb if not free else np.ones(len(r), bool)
         best = None
         for q in np.flatnonzero((gap <= (prm.contact_tol if free else prm.complete_contact_tol)) & away):
             a_id = int(ids[r[q]])
-            fa = ev_frames.get(a_id)
-            if fa is not None and len(fa) and np.min(np.abs(fa - tb)) <= prm.time_tol:
+            if _near(ev_frames.get(a_id, np.zeros(0)), tb, prm.time_tol):
                 continue
             tr = tracks[a_id]
             if tb < tr.frames[0] + 2 or tb > tr.frames[-1] - 2:
@@ -979,7 +1088,7 @@ def _probe_partners(prm, experiment, tracks, part, frame, dv, cen, ax, mass, dia
                         and (best is None or g > best[0]):
                     best = (g, a_id, tau)
                 continue
-            pred = -mass[b] * dv[b] / mass_t[r[q]]
+            pred = -mass[b] * dv[b] / grid.mass[r[q]]
             z, s_, tau = probe_kink(tr, tb, pred, fps=experiment.fps)
             if z >= prm.probe_z and 1 / prm.probe_ratio <= s_ <= prm.probe_ratio and (best is None or z > best[0]):
                 best = (z, a_id, tau)

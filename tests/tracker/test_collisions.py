@@ -462,14 +462,22 @@ def test_hinge_stats_match_the_reference():
     obs[[5, 6, 21, 40]] = np.nan
     tr = TrackData(tr.frames, tr.center, tr.axis, obs, tr.noise, np.array([118.6, 141.2]), 1)
     taus = np.arange(99.0, 161.0, 0.25)
-    for window in (6.0, 10.0):
-        hy, hh, ok = _hinge_stats(tr, taus, window, 8)
-        ref = [_hinge_at(tr, float(t), window, 8) for t in taus]
+    for window, cuts in ((6.0, ()), (10.0, ()), (10.0, np.array([150.0, 125.3]))):
+        hy, hh, ok = _hinge_stats(tr, taus, window, 8, cuts)
+        ref = [_hinge_at(tr, float(t), window, 8, cuts) for t in taus]
         np.testing.assert_array_equal(ok, [r is not None for r in ref])
         assert 0.5 * len(taus) < ok.sum() < len(taus)
         for q in np.flatnonzero(ok):
             np.testing.assert_allclose(hy[q], ref[q][0], rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(hh[q], ref[q][1], rtol=1e-9)
+    # a cut (an event time without a knot) ends the windows like a knot: 148.5 and 151.5 have two frames on
+    # each side within 141.2-161.5 but not within 141.2-150 or 150-161.5; a cut (or knot) at τ leaves nothing
+    for cuts, want in (((), [True, True, True]), ([150.0], [False, False, False])):
+        ok = _hinge_stats(tr, np.array([148.5, 150.0, 151.5]), 10.0, 8, cuts)[2]
+        assert ok.tolist() == want
+        assert [_hinge_at(tr, t, 10.0, 8, cuts) is not None for t in (148.5, 150.0, 151.5)] == want
+    knot = TrackData(tr.frames, tr.center, tr.axis, obs, tr.noise, np.array([118.6, 141.2, 150.0]), 1)
+    assert not _hinge_stats(knot, np.array([150.0]), 10.0, 8)[2][0] and _hinge_at(knot, 150.0, 10.0, 8) is None
 
 
 def test_pair_impulse_finds_a_shared_impulse():
@@ -511,13 +519,16 @@ def test_pair_scan_finds_a_collision_neither_fit_found():
         assert rows["kind"].tolist() == [KIND_PARTICLE] * 2
         np.testing.assert_allclose(rows["frame"], 120.3, atol=0.5)
         np.testing.assert_allclose(rows["time"], (rows["frame"] - EXP.cooling_start_frame) / EXP.fps)
+    # an event of rod 1 at 121 (0.7 frame after the kink) without a knot of its track, as probe rows, wall-probe
+    # rows and ω-only events are: its time ends rod 1's fit windows and no τ within time_tol of it is tried
+    # (before, rows at 118.5 and 123.5 on both rods: one impulse seen from both sides of an uncut window)
     near = events([(1, 121.0, [0, 0, -0.02], [0, 0, 0], [1, 0, 0], 1)])
     knotted = {1: dataclasses.replace(kicked[1], knots=np.array([121.0])), 2: kicked[2]}    # the event's knot
     for ev, trs, prm in ((far, kicked, CollisionParams(pair_scan_z=0.0)), (far, None, None),
                          (far, _pair(dv1=(0, 0, -0.04)), None),
                          (far, _pair(dv1=(0, 0.02, 0), dv2=(0, -0.02, 0)), None),
                          (far, _pair(dv1=(0, 0, -0.02), dv2=(0, 0, 0.02), z2=0.0051), None),
-                         (near, knotted, CollisionParams(probe_z=0.0))):
+                         (near, kicked, CollisionParams(probe_z=0.0)), (near, knotted, CollisionParams(probe_z=0.0))):
         out = classify_events(ev, static(), params=prm, tracks=trs)
         assert not np.any((out["particle"] == 2) | (out["partner"] == 2)), (prm, trs is None)
 
@@ -535,3 +546,52 @@ def test_pair_scan_false_alarms_and_reach():
                                                                                dv2=(0, 0, dv)), {}))
                for k in range(50)]
         assert np.mean(hit) >= share, dv
+
+
+def test_pair_scan_rows_keep_time_tol_from_every_event():
+    """The scan's rule "no event or row within `time_tol`" holds on the kink times themselves, not only on
+    the frames of the contact runs (padded by half a frame): with an event of rod 1 (no knot) anywhere from
+    frame 116 to 126, every scan row lies more than 2.5 frames from it, and the one impulse gives at most one
+    row per rod; rows exist on both sides of the event (the scan is not simply off near events)."""
+    kicked = _pair(dv1=(0, 0, -0.02), dv2=(0, 0, 0.02))
+    tol = CollisionParams().time_tol
+    sides = set()
+    for t in np.arange(116.0, 126.01, 0.25):
+        ev = events([(1, float(t), [0, 0, -0.02], [0, 0, 0], [1, 0, 0], 1)])
+        out = classify_events(ev, static(), params=CollisionParams(probe_z=0.0), tracks=kicked)
+        rows = out.select(out["partner"] != PARTNER_UNKNOWN)
+        assert sorted(rows["particle"].tolist()) in ([], [1, 2]), t
+        assert np.all(np.abs(rows["frame"] - t) > tol), (t, rows["frame"])
+        sides |= {bool(f > t) for f in rows["frame"]}
+    assert sides == {False, True}
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"mass_a": 0.0}, "mass_a"), ({"mass_b": -1e-5}, "mass_b"), ({"mass_a": math.nan}, "mass_a"),
+    ({"fps": 0.0}, "fps"), ({"normal": np.zeros(3)}, "normal"), ({"normal": np.ones(2)}, "normal"),
+    ({"normal": [0.0, np.inf, 1.0]}, "normal"), ({"min_frames": 2}, "min_frames"), ({"min_frames": 4}, "min_frames"),
+    ({"min_frames": 8.0}, "min_frames"), ({"window": 0.0}, "window"), ({"tau": math.nan}, "tau"),
+    ({"noise": np.zeros(3)}, "noise"), ({"noise": np.full(3, math.nan)}, "noise"),
+])
+def test_pair_impulse_and_probe_kink_name_a_bad_argument(kwargs, match):
+    """`pair_impulse` (and `probe_kink` for the arguments it shares) checks its arguments at the boundary and
+    names the bad one, instead of an IndexError (min_frames < 3), a wrapped index or inf / NaN (mass or noise
+    0); a normal of any non-zero length is normalised (z and s unchanged)."""
+    from tracker.collisions import pair_impulse, probe_kink
+
+    kw = dict(kwargs)
+    tr = _pair(dv1=(0, 0, -0.008), dv2=(0, 0, 0.008))
+    if "noise" in kw:
+        tr[1] = dataclasses.replace(tr[1], noise=kw.pop("noise"))
+    m = EXP.rod_types[0].mass
+    args = {"tau": 120.25, "normal": np.array([0.0, 0.0, -1.0]), "mass_a": m, "mass_b": m}
+    args.update({k: kw.pop(k) for k in list(kw) if k in args})
+    with pytest.raises(ValueError, match=match):
+        pair_impulse(tr[1], tr[2], args["tau"], args["normal"], args["mass_a"], args["mass_b"],
+                     **{"fps": EXP.fps, **kw})
+    if match in ("fps", "min_frames", "window", "noise"):
+        with pytest.raises(ValueError, match=match):
+            probe_kink(tr[1], 120.0, np.array([0.0, 0.0, 0.02]), **{"fps": EXP.fps, **kw})
+    if match == "normal" and np.shape(args["normal"]) == (3,):
+        z, s, _, _ = pair_impulse(tr[1], tr[2], 120.25, np.array([0.0, 0.0, -3.0]), m, m, fps=EXP.fps)
+        assert (z, s) == pair_impulse(tr[1], tr[2], 120.25, np.array([0.0, 0.0, -1.0]), m, m, fps=EXP.fps)[:2]
