@@ -24,7 +24,8 @@ velocity), with the rod's fitted centre and axis at the event time and its chang
   if one shows it, both get a particle row (the wall rod's kink stands for both hits);
 - **pair scan**: with the tracks, two rods at contact where neither has an event or a row are tested for one
   impulse pushing them apart along the contact normal, on both rods' measured centres at once (`pair_impulse`,
-  z ≥ `pair_scan_z`): a collision neither rod's fit could afford to find; both get a particle row;
+  z ≥ `pair_scan_z`; each rod's fit window ends at its knots and its event and row times): a collision neither
+  rod's fit could afford to find; both get a particle row;
 - **particle, partner unknown** (-99): every other event (most partners are untracked black rods);
 - **edges and corners**: a wall event whose rod touches a wall of another axis too, with the velocity change
   pointing away from it (within `second_wall_angle`), is a collision with both walls;

@@ -121,7 +121,7 @@ def test_wall_f1_target_at_low_noise(fitted):
 
 def test_collision_f1_target(fitted):
     """The issue's target F1 ≥ 0.9 for particle and wall collisions: met at 0.2 mm (particle 0.900, wall 0.911;
-    with this noise draw: over draws 0–3 the particle F1 at 0.2 mm is 0.866–0.912, see the strict xfail below)
+    with this noise draw: over draws 0–3 the particle F1 at 0.2 mm is 0.865–0.912, see the strict xfail below)
     and at 0.1 mm (0.922, 0.936), not at 0.3 mm (docs/trajectories.md)."""
     for noise in (1e-4, 2e-4):
         _, _, _, cm = fitted[noise]
@@ -156,7 +156,7 @@ def draws(drop, fitted, batches):
 
 def test_collision_scores_over_noise_draws(draws):
     """Measured over noise draws 0–3 (docs/trajectories.md): the target F1 ≥ 0.9 holds for particle and wall
-    collisions on every draw at 0.1 mm (particle 0.919–0.939, wall 0.928–0.944); mean particle F1 0.889 at
+    collisions on every draw at 0.1 mm (particle 0.919–0.932, wall 0.928–0.944); mean particle F1 0.889 at
     0.2 mm and 0.849 at 0.3 mm, wall 0.905 and 0.891; confusion ≤ 3 % on every draw."""
     for cm in draws[1e-4]:
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
@@ -168,7 +168,7 @@ def test_collision_scores_over_noise_draws(draws):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.2 mm on every noise draw: particle F1 "
-                   "0.866-0.912 (mean 0.889), wall 0.893-0.911 (docs/trajectories.md, Shortfalls)")
+                   "0.865-0.912 (mean 0.889), wall 0.893-0.911 (docs/trajectories.md, Shortfalls)")
 def test_collision_f1_target_on_every_draw_at_0_2_mm(draws):
     for cm in draws[2e-4]:
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
@@ -281,10 +281,12 @@ def test_wall_probe_raises_particle_recall(drop, batches):
 
 def test_pair_scan_raises_particle_recall(drop, batches):
     """The joint pair-impulse scan (`CollisionParams.pair_scan_z`): two rods at contact, neither with an event,
-    whose measured centres show one impulse pushing them apart. Particle recall 0.921 → 0.933 at 0.1 mm and
-    0.817 → 0.829 at 0.2 mm on noise draw 2, 0.793 → 0.805 at 0.3 mm on draw 3 (two true rows each), precision
-    not lower, wall F1 unchanged, confusion not higher (over draws 0–3 mean particle F1 +0.002 / +0.004 /
-    +0.002 at 0.1 / 0.2 / 0.3 mm)."""
+    whose measured centres show one impulse pushing them apart. Particle recall 0.817 → 0.829 at 0.2 mm on noise
+    draw 2, 0.793 → 0.805 at 0.3 mm on draw 3 (two true rows each), precision not lower, wall F1 unchanged,
+    confusion not higher (over draws 0–3 mean particle F1 +0.000 / +0.004 / +0.002 at 0.1 / 0.2 / 0.3 mm). At
+    0.1 mm on draw 2 it adds nothing since the fit windows end at a rod's event and row times too (before, a
+    true pair whose rod has a probe row 3.7 frames after it: its window between the two holds 7 frames, fewer
+    than 8)."""
     from tracker.fit import assemble
 
     exp, states, events = drop
@@ -294,7 +296,10 @@ def test_pair_scan_raises_particle_recall(drop, batches):
         fit, coll = assemble(batches[(noise, seed)], exp)
         _, on = score(exp, states, events, fit, coll)
         print(f"{noise * 1e3:.1f} mm, draw {seed}: pair scan off {off}\n  on {on}")
-        assert on.particle_recall >= off.particle_recall + 0.01, noise
+        if noise > 1e-4:
+            assert on.particle_recall >= off.particle_recall + 0.01, noise
+        else:
+            assert on.particle_recall == off.particle_recall
         assert on.particle_precision >= off.particle_precision
         assert on.wall_f1 == off.wall_f1 and on.confusion <= off.confusion + 1e-12
 
