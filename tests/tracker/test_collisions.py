@@ -595,3 +595,26 @@ def test_pair_impulse_and_probe_kink_name_a_bad_argument(kwargs, match):
     if match == "normal" and np.shape(args["normal"]) == (3,):
         z, s, _, _ = pair_impulse(tr[1], tr[2], 120.25, np.array([0.0, 0.0, -3.0]), m, m, fps=EXP.fps)
         assert (z, s) == pair_impulse(tr[1], tr[2], 120.25, np.array([0.0, 0.0, -1.0]), m, m, fps=EXP.fps)[:2]
+
+
+def test_segments_at_interpolates_and_skips_cancelling_axes():
+    """`_segments_at` (the pair scan's and the probes' fitted segments at sub-frame times): linear between
+    frames, with the axis normalised; off the grid, next to a missing frame, or where two consecutive axes cancel
+    (u then −u: the mean has no direction) it reports ok = False instead of dividing by ~0 (no warning under
+    filterwarnings=error)."""
+    from tracker.collisions import _segments_at, _track_grid
+
+    a = _track(n=10)
+    flip = a.axis.copy()
+    flip[5:] *= -1                                             # the axis turns over between frames 104 and 105
+    obs = a.observed.copy()
+    obs[7] = np.nan
+    b = dataclasses.replace(a, axis=flip, observed=obs)
+    center = a.center.copy()
+    center[7] = np.nan
+    b = dataclasses.replace(b, center=center)
+    g = _track_grid({1: a, 2: b}, static())
+    c, u, ok = _segments_at(g, np.array([0, 0, 1, 1, 1, 1]), np.array([102.25, 99.5, 102.25, 104.5, 106.5, 103.75]))
+    assert ok.tolist() == [True, False, True, False, False, True]
+    np.testing.assert_allclose(c[0], 0.75 * a.center[2] + 0.25 * a.center[3], rtol=1e-12)
+    np.testing.assert_allclose(u[[0, 2, 5]], np.tile([1.0, 0.0, 0.0], (3, 1)), atol=1e-12)
