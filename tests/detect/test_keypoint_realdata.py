@@ -1,6 +1,7 @@
-"""The keypoint detector's colour check on the real drop-tower frames of ../shared/realdata (skipped when
-absent): a palette learned from frames 500-502 and their hand-corrected rods, the shipped model (trained on
-rendered frames only) on frames 503-510, with and without the colour check.
+"""The keypoint detector on the real drop-tower frames of ../shared/realdata (skipped when absent), with a
+palette learned from frames 500-502 and their hand-corrected rods: the shipped model (trained on rendered
+frames only) on frames 503-510 with and without the colour check, and the model fine-tuned on the
+hand-corrected frames 500-509 (the detect -> correct -> retrain loop) on frames 510-519.
 """
 
 from __future__ import annotations
@@ -28,14 +29,24 @@ pytestmark = [pytest.mark.realdata, pytest.mark.slow, pytest.mark.keypoint,
 #: 0.706, median endpoint error 2.37 -> 2.28 px; black: precision 0.355 -> 0.618 at the same recall (0.75).
 GAIN_RECALL = 0.025
 GAIN_BLACK_PRECISION = 0.15
+#: Fine-tuning the shipped model on frames 500-509 (50 epochs, 250 steps), measured on frames 510-519
+#: (docs/keypoint.md): the seven colours' precision 0.712 -> 0.787 at the same recall (0.770 -> 0.773),
+#: black 0.649 -> 0.823 (recall 0.776 -> 0.780), median endpoint error 2.13 -> 2.04 px.
+TUNED_GAIN_PRECISION = 0.05
+TUNED_GAIN_BLACK_PRECISION = 0.1
 
 
-def test_the_colour_check_on_real_frames(tmp_path):
-    out = tmp_path / "gp3.json"
+@pytest.fixture(scope="module")
+def palette(tmp_path_factory):
+    out = tmp_path_factory.mktemp("palette") / "gp3.json"
     assert main(["palette", "learn", str(REAL / "gp3"), "--csv", str(REAL / "rods_gp3.csv"),
                  "--frames-range", "500:503", "--out", str(out), "--quiet"]) == 0
-    palette = load_palette(out)
-    src = FrameSource(REAL / "gp3", frame_range=(503, 511))
+    return load_palette(out)
+
+
+def _scores(palette, first, stop, **options):
+    """Metrics of the seven colours and of black on frames first … stop − 1 for each set of detector options."""
+    src = FrameSource(REAL / "gp3", frame_range=(first, stop))
     numbers = list(src.numbers)
     with open(REAL / "rods_gp3.csv", newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if int(r["frame"]) in set(numbers)]
@@ -47,15 +58,35 @@ def test_the_colour_check_on_real_frames(tmp_path):
     colours = [i for i, n in enumerate(palette.names) if n != "black"]
     black = [palette.index("black")]
     res = {}
-    for check in (False, True):
-        dets = detect_frames_keypoint(images, palette=palette, device="cpu", color_check=check)
+    for name, kw in options.items():
+        dets = detect_frames_keypoint(images, palette=palette, device="cpu", **kw)
         det = Table.concat([Table({"frame": np.full(len(t), n, np.int32), **t.columns})
                             for n, t in zip(numbers, dets, strict=True)])
-        res[check] = [detection_metrics(truth, det, tracked=tr) for tr in (colours, black)]
-    (before, before_black), (after, after_black) = res[False], res[True]
+        res[name] = [detection_metrics(truth, det, tracked=tr) for tr in (colours, black)]
+    return res
+
+
+def test_the_colour_check_on_real_frames(palette):
+    res = _scores(palette, 503, 511, before={"color_check": False}, after={"color_check": True})
+    (before, before_black), (after, after_black) = res["before"], res["after"]
     assert before.n_truth == 8 * 175
     assert after.recall >= before.recall + GAIN_RECALL, (after, before)
     assert after.precision >= before.precision, (after, before)
     assert after.err_median <= before.err_median, (after, before)
     assert after_black.recall >= before_black.recall - 0.02, (after_black, before_black)
     assert after_black.precision >= before_black.precision + GAIN_BLACK_PRECISION, (after_black, before_black)
+
+
+def test_fine_tuning_on_hand_corrected_frames(palette, tmp_path):
+    tuned = tmp_path / "tuned.pt"
+    assert main(["train-detector", "--csv", str(REAL / "rods_gp3.csv"), "--frames-dir", str(REAL / "gp3"),
+                 "--frames-range", "500:510", "--epochs", "50", "--threads", "1", "--out", str(tuned),
+                 "--quiet"]) == 0
+    res = _scores(palette, 510, 520, shipped={}, tuned={"model": tuned})
+    (before, before_black), (after, after_black) = res["shipped"], res["tuned"]
+    assert before.n_truth == 10 * 175
+    assert after.precision >= before.precision + TUNED_GAIN_PRECISION, (after, before)
+    assert after.recall >= before.recall - 0.01, (after, before)
+    assert after.err_median <= before.err_median, (after, before)
+    assert after_black.precision >= before_black.precision + TUNED_GAIN_BLACK_PRECISION, (after_black, before_black)
+    assert after_black.recall >= before_black.recall - 0.02, (after_black, before_black)
