@@ -413,6 +413,27 @@ class VelocityMetrics:
         return asdict(self)
 
 
+def collision_frames(events: Table, *, tol_frames: float = 2.0) -> np.ndarray:
+    """The (frame, particle) pairs within ±`tol_frames` of each true collision of a particle, rounded outwards.
+
+    Parameters
+    ----------
+    events : Table
+        `truth_events` output: frame (float), particle.
+    tol_frames : float
+        Half-width, frames.
+
+    Returns
+    -------
+    (M, 2) int64 ndarray
+        For `velocity_metrics(..., exclude=)`: the issue's velocity error leaves these frames out, where a fit
+        with sub-frame kinks is not meant to follow the impulse.
+    """
+    rows = [(f, int(p)) for f0, p in zip(events["frame"], events["particle"], strict=True)
+            for f in range(int(np.floor(f0 - tol_frames)), int(np.ceil(f0 + tol_frames)) + 1)]
+    return np.array(rows, dtype=np.int64).reshape(-1, 2)
+
+
 def velocity_metrics(fit: Table, states: Table, track_to_truth: Mapping[int, int], *,
                      exclude: np.ndarray | None = None) -> VelocityMetrics:
     """RMSE of the fitted centre velocity and perpendicular angular velocity against truth.
@@ -686,14 +707,17 @@ def evaluate_experiment(exp_path, truth_path=None, *, t_min: float = 0.2, tol_fr
     t_min : float
         Haff fit window start, s.
     tol_frames : float
-        Collision match tolerance, frames.
+        Collision match tolerance, frames; also the half-width of the frames around true collisions that the
+        velocity errors away from collisions leave out.
 
     Returns
     -------
     dict (JSON-ready, NaN → None)
         ``files``; ``detection`` (camera → recall, precision, err_median, err_p95 px, counts);
         ``reconstruction`` (err_median_mm, err_p95_mm, counts); ``tracking`` (idf1, mota, id_switches, …);
-        ``velocity`` (velocity_rmse, omega_rmse relative, …); ``collisions`` (particle_/wall_ precision,
+        ``velocity`` (velocity_rmse, omega_rmse relative, over every fitted row; with ``/truth/collisions``
+        also velocity_rmse_away, omega_rmse_away, n_away: the same without the rows within ±`tol_frames` of
+        a true collision of the rod, `collision_frames`); ``collisions`` (particle_/wall_ precision,
         recall, f1, confusion, counts); ``physics`` (`physics_metrics`); ``skipped``: section → why.
 
     Raises
@@ -749,9 +773,14 @@ def evaluate_experiment(exp_path, truth_path=None, *, t_min: float = 0.2, tol_fr
     if "fit" in tables and mapping is not None:
         fit = store.read_table(exp_path, "fit")
         res["velocity"] = velocity_metrics(fit, states, mapping).as_dict()
-        if "collisions" in tables and store.has_group(truth_path, "truth/collisions"):
+        if store.has_group(truth_path, "truth/collisions"):
             tracked_ids = np.unique(states["particle"][np.isin(states["color"], tracked)])
             tev = truth_events(store.read_table(truth_path, "truth/collisions"), fps=exp.fps, particles=tracked_ids)
+            # the same errors away from the collisions (±tol_frames of each true one left out)
+            away = velocity_metrics(fit, states, mapping, exclude=collision_frames(tev, tol_frames=tol_frames))
+            res["velocity"].update(velocity_rmse_away=away.velocity_rmse, omega_rmse_away=away.omega_rmse,
+                                   n_away=away.n)
+        if "collisions" in tables and store.has_group(truth_path, "truth/collisions"):
             frames = (float(fit["frame"].min()), float(fit["frame"].max())) if len(fit) else None
             res["collisions"] = collision_metrics(store.read_table(exp_path, "collisions"), tev, mapping,
                                                   tol_frames=tol_frames, frames=frames).as_dict()

@@ -34,6 +34,7 @@ TOLERANCES: dict[str, tuple[float, float]] = {
     "tracking.id_switches": (1, 0),
     "velocity.velocity_rmse": (0, 0.05),
     "velocity.omega_rmse": (0, 0.05),
+    "velocity.velocity_rmse_away": (0, 0.05),
     "collisions.particle_f1": (0.05, 0),
     "collisions.wall_f1": (0.05, 0),
     "physics.haff_tau.thin.total.measured": (0, 0.05),

@@ -94,19 +94,20 @@ def test_accuracy_rows_convert_and_judge_the_metrics():
         "detection": {"cam1": {"recall": 0.995}, "cam2": {"recall": 0.9912}},
         "reconstruction": {"err_median_mm": 0.0812},
         "tracking": {"id_switches": 2, "idf1": 0.97},
-        "velocity": {"velocity_rmse": 0.0251, "omega_rmse": 0.2},
+        "velocity": {"velocity_rmse": 0.0451, "omega_rmse": 0.2, "velocity_rmse_away": 0.0251},
         "collisions": {"particle_f1": 0.91, "wall_f1": 0.85},
         "physics": {"haff_tau": {"thin": {"total": {"rel_error": -0.021}}, "thick": {"total": {"rel_error": 0.04}}}},
     }
     rows = {name: (value, target) for name, value, target in accuracy_rows(metrics)}
     assert rows["detection recall (worse camera)"] == (0.9912, ">= 0.99")
-    assert rows["velocity RMSE (% of mean speed)"][0] == pytest.approx(2.51)
+    assert rows["velocity RMSE (% of mean speed)"] == (pytest.approx(4.51), "")
+    assert rows["velocity RMSE off collisions (%)"] == (pytest.approx(2.51), "<= 3")
     assert rows["Haff time, thin (% error)"][0] == pytest.approx(-2.1)
     table = {line[:36].strip(): line.split()[-1] for line in format_accuracy(metrics).splitlines()[2:]}
     assert table["detection recall (worse camera)"] == "yes"
     assert table["median 3D endpoint error (mm)"] == "yes"
     assert table["identity switches"] == "no"
-    assert table["velocity RMSE (% of mean speed)"] == "yes"
+    assert table["velocity RMSE off collisions (%)"] == "yes"
     assert table["collision F1, particle"] == "yes" and table["collision F1, wall"] == "no"
     assert table["Haff time, thin (% error)"] == "yes" and table["Haff time, thick (% error)"] == "no"
     # a missing section: no value, and a target not met

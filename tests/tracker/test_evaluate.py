@@ -13,6 +13,7 @@ from test_analysis import make_truth_drop, measured_copy
 from tracker import store
 from tracker.cli import main
 from tracker.evaluate import (
+    collision_frames,
     collision_metrics,
     detection_metrics,
     evaluate_experiment,
@@ -166,6 +167,8 @@ def test_evaluate_experiment_of_a_perfect_measurement(files):
     assert m["tracking"]["n_truth"] == n_rows
     assert m["velocity"]["velocity_rmse"] == pytest.approx(0.0, abs=1e-12)
     assert m["velocity"]["omega_rmse"] == pytest.approx(0.0, abs=1e-9)
+    assert m["velocity"]["velocity_rmse_away"] == pytest.approx(0.0, abs=1e-12)
+    assert 0 < m["velocity"]["n_away"] < m["velocity"]["n"]
     assert m["collisions"]["particle_f1"] == 1.0 and m["collisions"]["wall_f1"] == 1.0
     ph = m["physics"]
     for name in ("thin", "thick"):
@@ -219,3 +222,30 @@ def test_cli_evaluate_json_table_and_report(files, tmp_path, capsys):
     assert "Accuracy against the simulator" in page and "id_switches" in page
     assert main(["evaluate", str(meas), "--truth", str(tmp_path / "none.h5")]) == 2
     assert "none.h5" in capsys.readouterr().err
+
+
+def test_collision_frames_round_outwards():
+    ev = Table({"frame": np.array([10.4, 3.0]), "particle": np.array([3, 5])})
+    got = collision_frames(ev, tol_frames=2.0)
+    assert got.tolist() == [[f, 3] for f in range(8, 14)] + [[f, 5] for f in range(1, 6)]
+    assert collision_frames(ev.select(np.zeros(2, bool))).shape == (0, 2)
+
+
+def test_velocity_away_from_collisions_leaves_out_only_their_frames(files, tmp_path):
+    # the fitted velocities wrong by 0.1 m/s within ±2 frames of every true collision of a rod, right elsewhere
+    sim, meas, _ = files
+    bad = tmp_path / "exp.h5"
+    bad.write_bytes(meas.read_bytes())
+    exp = store.read_experiment(sim)
+    tev = truth_events(store.read_table(sim, "truth/collisions"), fps=exp.fps)
+    near = {(int(f), int(p)) for f, p in collision_frames(tev)}
+    fit = store.read_table(bad, "fit")
+    # track id = truth id + 100 (measured_copy)
+    hit = np.array([(int(f), int(p) - 100) in near for f, p in zip(fit["frame"], fit["particle"], strict=True)])
+    assert 0 < hit.mean() < 0.9
+    fit["velocity"] = fit["velocity"] + 0.1 * hit[:, None]
+    store.write_table(bad, "fit", fit)
+    m = evaluate_experiment(bad, sim)["velocity"]
+    assert m["velocity_rmse"] > 0.1
+    assert m["velocity_rmse_away"] == pytest.approx(0.0, abs=1e-12)
+    assert m["n_away"] == int((~hit).sum())

@@ -15,7 +15,7 @@ import pytest
 from tracker import trendfilter as tf
 from tracker.collisions import CollisionParams
 from tracker.config import Box, Excitation, mixture
-from tracker.evaluate import collision_metrics, truth_events, velocity_metrics
+from tracker.evaluate import collision_frames, collision_metrics, truth_events, velocity_metrics
 from tracker.fit import fit_rods
 from tracker.store import Table
 
@@ -55,9 +55,7 @@ def score(exp, states, events, fit, coll):
     ident = {int(p): int(p) for p in np.unique(states["particle"])}
     last = int(states["frame"].max())
     # ±2 frames around every true collision of a rod are left out of the velocity error
-    ex = np.array([(f, p) for f0, p in zip(events["frame"], events["particle"], strict=True)
-                   for f in range(int(np.floor(f0)) - 2, int(np.ceil(f0)) + 3)])
-    vm = velocity_metrics(fit, states, ident, exclude=ex)
+    vm = velocity_metrics(fit, states, ident, exclude=collision_frames(events, tol_frames=2.0))
     # events need data on both sides: truth events in frames 3 … last − 3 are scored, detections in
     # 1 … last − 1 except those that only a truth event outside the scored frames explains (same rod within
     # ±2 frames, none inside): the drop starts with a burst of collisions in frames 0 … 3, and their correct

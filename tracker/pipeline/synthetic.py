@@ -199,7 +199,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "detection recall (worse camera)": (">=", 0.99),
     "median 3D endpoint error (mm)": ("<=", 0.1),
     "identity switches": ("<=", 0),
-    "velocity RMSE (% of mean speed)": ("<=", 3.0),
+    "velocity RMSE off collisions (%)": ("<=", 3.0),
     "collision F1, particle": (">=", 0.9),
     "collision F1, wall": (">=", 0.9),
 }
@@ -224,9 +224,11 @@ def accuracy_rows(metrics: Mapping[str, Any]) -> list[tuple[str, float | None, s
     Returns
     -------
     list of (str, float or None, str)
-        Detection recall of the worse camera, median 3D endpoint error (mm), identity switches, velocity and
-        angular-velocity RMSE (% of the mean truth value), particle and wall collision F1, and per rod type the
-        relative error of the Haff time of the total energy (%, measured vs the truth of the rods seen).
+        Detection recall of the worse camera, median 3D endpoint error (mm), identity switches, velocity RMSE
+        (% of the mean truth speed) over every fitted row and away from true collisions (±2 frames left out;
+        the target applies to this one), angular-velocity RMSE (% of the mean truth value), particle and
+        wall collision F1, and per rod type the relative error of the Haff time of the total energy (%,
+        measured vs the truth of the rods seen).
     """
     rows: list[tuple[str, float | None, str]] = []
 
@@ -246,7 +248,10 @@ def accuracy_rows(metrics: Mapping[str, Any]) -> list[tuple[str, float | None, s
     rows.append((name, _get(metrics, "tracking", "id_switches"), target(name)))
     rows.append(("IDF1", _get(metrics, "tracking", "idf1"), ""))
     v = _get(metrics, "velocity", "velocity_rmse")
-    name = "velocity RMSE (% of mean speed)"
+    rows.append(("velocity RMSE (% of mean speed)", None if v is None else 100 * v, ""))
+    # the target holds away from collisions (issue 8: ±2 frames of each true collision left out)
+    v = _get(metrics, "velocity", "velocity_rmse_away")
+    name = "velocity RMSE off collisions (%)"
     rows.append((name, None if v is None else 100 * v, target(name)))
     w = _get(metrics, "velocity", "omega_rmse")
     rows.append(("angular velocity RMSE (% of mean)", None if w is None else 100 * w, ""))
