@@ -1170,6 +1170,27 @@ def _sample(image, x, y, out):
     return True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _rod_axis(rods, i):
+    """Rod i of an (M, >= 4) array of x1, y1, x2, y2 rows: its length and unit axis (0, 0 below 2 px)."""
+    x1 = rods[i, 0]
+    y1 = rods[i, 1]
+    x2 = rods[i, 2]
+    y2 = rods[i, 3]
+    length = math.hypot(x2 - x1, y2 - y1)
+    if length < 2.0:
+        return length, 0.0, 0.0
+    return length, (x2 - x1) / length, (y2 - y1) / length
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _colour_step(rodc, bg, d):
+    """The step from the background to the rod colour, d = rodc − bg in place, and its squared length."""
+    for q in range(3):
+        d[q] = rodc[q] - bg[q]
+    return d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+
+
 @njit(cache=True, nogil=True)
 def _fraction(c, bg, d, dd):
     """Share of the rod colour in a pixel colour `c` mixed from background `bg` and rod colour,
@@ -1278,7 +1299,7 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
         y2 = rods[i, 3]
         w = max(rods[i, 4], 2.0)
         k = lab[i]
-        length = math.hypot(x2 - x1, y2 - y1)
+        length, ux, uy = _rod_axis(rods, i)
         out[i, 0] = x1
         out[i, 1] = y1
         out[i, 2] = x2
@@ -1289,8 +1310,6 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
         out[i, 7] = 0.0
         if length < 2.0:
             continue
-        ux = (x2 - x1) / length
-        uy = (y2 - y1) / length
         nx = -uy
         ny = ux
         # support of the axis, and the rod's own colour from the samples on its class
@@ -1329,9 +1348,7 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
             if not ok:
                 continue
             bg /= nb
-            for q in range(3):
-                d[q] = rodc[q] - bg[q]
-            dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            dd = _colour_step(rodc, bg, d)
             if dd < 100.0:
                 continue
             area = 0.0
@@ -1383,9 +1400,7 @@ def refine_rods(image, labels, rods, lab, wall, resid, out):
                 bg[:] = wall
             else:
                 bg /= nb
-            for q in range(3):
-                d[q] = rodc[q] - bg[q]
-            dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            dd = _colour_step(rodc, bg, d)
             if dd < 100.0:
                 continue
             # a free end: past it every colour mixes the rod's and the background's (a blurred or faded
@@ -1474,16 +1489,12 @@ def profile_widths(image, labels, rods, lab, out):
     for i in range(m):
         x1 = rods[i, 0]
         y1 = rods[i, 1]
-        x2 = rods[i, 2]
-        y2 = rods[i, 3]
         w = max(rods[i, 4], 2.0)
         k = lab[i]
         out[i] = rods[i, 4]
-        length = math.hypot(x2 - x1, y2 - y1)
+        length, ux, uy = _rod_axis(rods, i)
         if length < 2.0:
             continue
-        ux = (x2 - x1) / length
-        uy = (y2 - y1) / length
         nx = -uy
         ny = ux
         ncol = _axis_samples(image, labels, x1, y1, ux, uy, length, k, c, rodc)[2]
@@ -1534,9 +1545,7 @@ def profile_widths(image, labels, rods, lab, out):
                     bg += c
                     nb += 1
             bg /= nb
-            for q in range(3):
-                d[q] = rodc[q] - bg[q]
-            dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            dd = _colour_step(rodc, bg, d)
             if dd < 100.0:
                 continue
             dn = _chroma_step(bg, rodc, e, bgn)
