@@ -1,0 +1,113 @@
+"""Frame decoding (`detect.frames.decode_image`, `read_image`): the pixels OpenCV gives, faster for JPEG."""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+import pytest
+
+from detect.frames import FrameError, decode_image, read_image
+
+
+@pytest.fixture(scope="module")
+def picture() -> np.ndarray:
+    """A smooth colour picture with edges (what a JPEG encoder meets in a frame), 241 × 317 px."""
+    rng = np.random.default_rng(7)
+    yy, xx = np.mgrid[0:241, 0:317]
+    img = np.stack([120 + 60 * np.sin(xx / 17.0), 140 + 50 * np.cos(yy / 11.0), 90 + 0.4 * xx], -1)
+    img = img + rng.normal(0, 6, img.shape)
+    cv2.line(img, (20, 30), (280, 200), (30, 200, 240), 9)
+    cv2.circle(img, (160, 120), 40, (250, 40, 60), -1)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _jpeg(img: np.ndarray, *params: int) -> bytes:
+    ok, buf = cv2.imencode(".jpg", img, list(params))
+    assert ok
+    return buf.tobytes()
+
+
+def _opencv(data: bytes) -> np.ndarray | None:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+def _with_exif_orientation(data: bytes, orientation: int) -> bytes:
+    """The JPEG with an APP1 Exif block (one IFD entry: Orientation) right after its SOI marker."""
+    tiff = b"MM\x00\x2a\x00\x00\x00\x08" + struct.pack(">H", 1) + struct.pack(">HHII", 0x0112, 3, 1, orientation << 16)
+    app1 = b"Exif\x00\x00" + tiff + b"\x00\x00\x00\x00"
+    return data[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + data[2:]
+
+
+@pytest.mark.parametrize("kind", ["420 q95", "444 q95", "q70", "progressive", "grey", "odd size"])
+def test_jpeg_pixels_are_opencvs(picture, kind):
+    img = picture[:239, :313] if kind == "odd size" else picture
+    if kind == "grey":
+        img = img[:, :, 1]
+    params = {
+        "420 q95": (cv2.IMWRITE_JPEG_QUALITY, 95),
+        "444 q95": (cv2.IMWRITE_JPEG_QUALITY, 95, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                    cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444),
+        "q70": (cv2.IMWRITE_JPEG_QUALITY, 70),
+        "progressive": (cv2.IMWRITE_JPEG_PROGRESSIVE, 1),
+    }.get(kind, ())
+    data = _jpeg(img, *params)
+    got = decode_image(data)
+    ref = _opencv(data)
+    assert got.dtype == np.uint8 and got.shape == ref.shape == (*img.shape[:2], 3)
+    assert np.array_equal(got, ref)
+    assert np.array_equal(decode_image(np.frombuffer(data, np.uint8)), ref)
+
+
+def test_plain_jpegs_take_the_fast_decoder(picture, monkeypatch):
+    simplejpeg = pytest.importorskip("simplejpeg")
+    calls = []
+    real = simplejpeg.decode_jpeg
+    monkeypatch.setattr(simplejpeg, "decode_jpeg", lambda *a, **k: calls.append(1) or real(*a, **k))
+    data = _jpeg(picture)
+    decode_image(data)
+    assert calls == [1]
+    # Exif data (OpenCV turns the image by its orientation) and other formats go to OpenCV
+    decode_image(_with_exif_orientation(data, 1))
+    decode_image(cv2.imencode(".png", picture)[1].tobytes())
+    assert calls == [1]
+
+
+def test_exif_orientation_is_applied_as_opencv_does(picture):
+    data = _with_exif_orientation(_jpeg(picture), 6)
+    got = decode_image(data)
+    ref = _opencv(data)
+    assert ref.shape == (picture.shape[1], picture.shape[0], 3)  # OpenCV turned it
+    assert np.array_equal(got, ref)
+
+
+@pytest.mark.parametrize("ext", [".png", ".bmp", ".tiff"])
+def test_other_formats_are_opencvs(picture, ext):
+    data = cv2.imencode(ext, picture)[1].tobytes()
+    assert np.array_equal(decode_image(data), picture)
+
+
+def test_truncated_corrupt_and_empty(picture):
+    data = _jpeg(picture)
+    cut = data[: len(data) // 2]
+    ref = _opencv(cut)  # OpenCV decodes what it can of a cut file: so does decode_image
+    got = decode_image(cut)
+    assert (got is None) == (ref is None)
+    if ref is not None:
+        assert np.array_equal(got, ref)
+    assert decode_image(b"\xff\xd8" + bytes(200)) is None
+    assert decode_image(b"not an image at all") is None
+    assert decode_image(b"") is None
+
+
+def test_read_image_names_the_bad_file(picture, tmp_path):
+    good = tmp_path / "000001.jpg"
+    good.write_bytes(_jpeg(picture))
+    assert np.array_equal(read_image(good), _opencv(good.read_bytes()))
+    bad = tmp_path / "000002.jpg"
+    bad.write_bytes(b"\xff\xd8garbage")
+    with pytest.raises(FrameError, match="000002.jpg: not an image"):
+        read_image(bad)
+    with pytest.raises(FrameError, match="000003.jpg: image not found"):
+        read_image(tmp_path / "000003.jpg")
