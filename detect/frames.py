@@ -115,8 +115,9 @@ def decode_image(data: np.ndarray | bytes) -> np.ndarray | None:
     """An encoded image (the bytes of a file) as (H, W, 3) uint8 BGR, or None when it cannot be decoded.
 
     The same pixels as ``cv2.imdecode(data, cv2.IMREAD_COLOR)``. A baseline or progressive JPEG without Exif
-    data is decoded by simplejpeg (libjpeg-turbo with its SIMD code: about 2.4 times faster than OpenCV's
-    build on this machine, 6.5 against 16 ms for a 1280 × 960 frame, and bit-identical); anything else,
+    data is decoded by simplejpeg (its own libjpeg-turbo build; bit-identical, and faster than OpenCV's on
+    the project machine: 5.5 against 8.0 ms a 1280 × 960 frame between detections, 5-7 against 12-17 ms in
+    a loop of decodes alone); anything else,
     a JPEG whose Exif orientation OpenCV applies, or a JPEG simplejpeg refuses (OpenCV decodes what it
     can of a truncated file), goes to OpenCV.
     """
