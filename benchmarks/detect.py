@@ -12,11 +12,15 @@ frames in memory, with the accuracy beside it (tracker.evaluate definitions: rec
 - the real frames of ../shared/realdata (when present): a palette learned from frames 500-502 and their
   hand-corrected rods, detection on frames 503-519.
 
+Each set is run `--passes` times over (its files written that many times under new frame numbers), so that
+the worker processes' start (forking, the first tasks) is spread over a run of some length as in a drop of
+900 frames; the accuracy columns count every pass (the same detections each time).
+
 The reference row is a plain nearest-colour threshold detector (OpenCV connected components and
 minimum-area rectangles, `reference_detect`), measured in the same run on the same frames: on a shared
 machine compare ratios to it, not absolute rates.
 
-Usage:  python benchmarks/detect.py [--frames 8] [--repeat 2] [--no-real]
+Usage:  python benchmarks/detect.py [--frames 8] [--passes 4] [--repeat 2] [--no-real]
 """
 
 from __future__ import annotations
@@ -92,7 +96,22 @@ def _rate(fn, n: int, repeat: int) -> tuple[float, object]:
     return n / best, out
 
 
+def _passes(files: list[Path], truth: Table, passes: int, folder: Path) -> tuple[list[int], Table]:
+    """`files` written `passes` times into `folder` as frames p · len(files) + k, with the truth of each copy
+    (`truth` numbered 0 .. len(files) - 1 by position); returns the frame numbers and that truth."""
+    folder.mkdir()
+    numbers, parts = [], []
+    for p in range(passes):
+        for k, f in enumerate(files):
+            n = p * len(files) + k
+            (folder / f"{n:06d}{f.suffix}").write_bytes(f.read_bytes())
+            numbers.append(n)
+        parts.append(Table({**truth.columns, "frame": (truth["frame"] + p * len(files)).astype(np.int32)}))
+    return numbers, Table.concat(parts)
+
+
 def _rows(name, source, images, numbers, truth, palette, options, repeat, tracked=None):
+    """The rows of one set: `images` (decoded, in memory) are frames `numbers` of `source`."""
     det = ColorDetector(palette, **options)
     det(images[0])  # compiled and warm
     out = []
@@ -112,7 +131,7 @@ def _rows(name, source, images, numbers, truth, palette, options, repeat, tracke
     return out
 
 
-def rendered(n_frames: int, repeat: int, tmp: Path):
+def rendered(n_frames: int, passes: int, repeat: int, tmp: Path):
     from dataclasses import replace
 
     from simulate.render import RenderOptions, _encode_jpeg, random_states, render_view
@@ -121,7 +140,7 @@ def rendered(n_frames: int, repeat: int, tmp: Path):
 
     exp = mixture()
     cam = default_rig(exp)["cam1"]
-    folder = tmp / "cam1"
+    folder = tmp / "render"
     folder.mkdir()
     images, truths = [], []
     options = RenderOptions()
@@ -134,12 +153,12 @@ def rendered(n_frames: int, repeat: int, tmp: Path):
         (folder / f"{k:06d}.jpg").write_bytes(data)
         images.append(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
         truths.append(tr)
-    truth = Table.concat(truths)
-    return _rows("rendered mixture", FrameSource(folder), images, list(range(n_frames)), truth, exp.palette,
+    numbers, truth = _passes(sorted(folder.iterdir()), Table.concat(truths), passes, tmp / "cam1")
+    return _rows("rendered mixture", FrameSource(tmp / "cam1"), images * passes, numbers, truth, exp.palette,
                  {"aspect": aspect_ratios(exp)}, repeat, tracked=exp.palette.tracked)
 
 
-def real(repeat: int):
+def real(passes: int, repeat: int, tmp: Path):
     from detect.palette_learn import learn_palette
     from tracker.config import MEASURED_RGB, Color, default_palette
 
@@ -162,24 +181,30 @@ def real(repeat: int):
     palette = learn_palette([src.read(n) for n in learn], [rods({n}) for n in learn], palette=base)
     t_learn = time.perf_counter() - t0
     test = FrameSource(REAL / "gp3", frame_range=(503, 520))
-    numbers = list(test.numbers)
-    images = [test.read(n) for n in numbers]
-    return _rows("real frames (gp3)", test, images, numbers, rods(set(numbers)), palette, {}, repeat), t_learn
+    first = list(test.numbers)
+    truth = rods(set(first))
+    truth = Table({**truth.columns, "frame": np.searchsorted(first, truth["frame"]).astype(np.int32)})
+    numbers, truth = _passes([test.file(n) for n in first], truth, passes, tmp / "gp3")
+    images = [test.read(n) for n in first] * passes
+    return _rows("real frames (gp3)", FrameSource(tmp / "gp3"), images, numbers, truth, palette, {}, repeat), \
+        t_learn
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=8, help="rendered frames")
+    ap.add_argument("--passes", type=int, default=4, help="runs over each set's frames in one timed run")
     ap.add_argument("--repeat", type=int, default=2, help="runs per row (the best is kept)")
     ap.add_argument("--no-real", action="store_true", help="skip the real frames")
     args = ap.parse_args(argv)
-    print(f"# machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    print(f"# machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; {args.frames} rendered frames, "
+          f"{args.passes} passes over each set")
     with tempfile.TemporaryDirectory() as tmp:
-        rows = rendered(args.frames, args.repeat, Path(tmp))
-    t_learn = None
-    if not args.no_real and (REAL / "rods_gp3.csv").is_file():
-        more, t_learn = real(args.repeat)
-        rows += more
+        rows = rendered(args.frames, args.passes, args.repeat, Path(tmp))
+        t_learn = None
+        if not args.no_real and (REAL / "rods_gp3.csv").is_file():
+            more, t_learn = real(args.passes, args.repeat, Path(tmp))
+            rows += more
     print("| frames | run | frames/s | × reference | recall | precision | median px | p95 px |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     ref = {name: fps for name, run, fps, _ in rows if run.startswith("reference")}
