@@ -136,6 +136,11 @@ class CollisionParams:
     pair_scan_split : float
         Largest χ² (1 degree of freedom) of the two rods' amplitudes fitted separately against the shared one:
         both rods must show the impulse, not one rod's kink alone.
+    wall_pair_cos : float
+        Wall pairs: two wall events of rods within `complete_contact_tol` (surface gap at their common time)
+        whose relative velocity change points along the contact normal, pushing them apart, by at least this
+        cosine are also a collision of the two (a particle row on each kink, beside its wall row); pairs best
+        first, each event once. A value above 1 turns it off.
     """
 
     wall_tol: float = 2.5e-3
@@ -157,6 +162,7 @@ class CollisionParams:
     second_wall_angle: float = 65.0
     second_wall_tol: float = 1.5e-3
     pair_scan_z: float = 3.5
+    wall_pair_cos: float = 0.6
     pair_scan_local_z: float = 2.0
     pair_scan_split: float = 4.0
 
@@ -164,7 +170,7 @@ class CollisionParams:
         for name in ("wall_tol", "pair_wall_tol", "contact_tol", "complete_contact_tol", "time_tol", "momentum_tol",
                      "merge_frames", "time_window", "complete_significance", "probe_z", "wall_probe_gain",
                      "second_wall_angle", "second_wall_tol", "pair_scan_z", "pair_scan_local_z",
-                     "pair_scan_split"):
+                     "pair_scan_split", "wall_pair_cos"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"collisions: {name} must be a finite number >= 0, got {v!r}")
@@ -950,10 +956,25 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     kind[free[w != 0]] = KIND_WALL
     partner[free[w != 0]] = w[w != 0]
 
+    # ---- wall pairs: two wall events of rods at contact whose relative velocity change pushes them apart
+    comp_i, comp_p = [], []
+    if prm.wall_pair_cos <= 1.0 and len(wei):
+        rel_w = dv[wei] - dv[wej]
+        push_w = np.sum(rel_w * wnrm, axis=1) / np.maximum(np.linalg.norm(rel_w, axis=1), 1e-300)
+        both_wall = (kind[wei] == KIND_WALL) & (kind[wej] == KIND_WALL)
+        used = np.zeros(n, bool)
+        for q in np.flatnonzero(both_wall & (push_w >= prm.wall_pair_cos))[np.argsort(-push_w[both_wall & (
+                push_w >= prm.wall_pair_cos)], kind="stable")]:
+            i, j = int(wei[q]), int(wej[q])
+            if used[i] or used[j]:
+                continue
+            used[i] = used[j] = True
+            comp_i += [i, j]
+            comp_p += [int(part[j]), int(part[i])]
+
     # ---- completion: an event still without a partner whose rod is pushed away from a rod at contact that
     # has an event of its own within time_tol, already taken by a wall or by a third rod (one kink of that rod
     # stands for both contacts): the contact is a collision of the two, and that kink gets a particle row
-    comp_i, comp_p = [], []
     far_pair = np.zeros(n, bool)      # completed beyond contact_tol: no wall row of its own from the pair rule
     if prm.complete_partners and len(wei):
         lone = np.zeros(n, bool)

@@ -442,6 +442,29 @@ def test_a_hit_into_an_edge_is_a_collision_with_both_walls():
     assert rows([0.1, 0.0, 0.15], CollisionParams(second_wall_tol=2.5e-3)) == [(KIND_WALL, -5), (KIND_WALL, -1)]
 
 
+def test_two_wall_hits_pushing_apart_are_a_collision_too():
+    """Two rods side by side on the floor (axes along x, surface gap 2.3 mm: beyond `contact_tol`, within
+    `complete_contact_tol`) both bounce off it within a frame and apart in y: each kink is a floor hit and a
+    collision of the two. Not when the relative velocity change leans less than `wall_pair_cos` along the
+    contact normal, nor with the step off."""
+    r = EXP.rod_types[0].diameter / 2
+    z = -HALF[2] + r + 5e-4
+    def rows(dv1, dv2, prm=None):
+        ev = events([(1, 300.0, dv1, [0, 0, z], [1, 0, 0], 1), (2, 300.6, dv2, [0, 2 * r + 2.3e-3, z], [1, 0, 0], 1)])
+        out = classify_events(ev, static(), params=prm)
+        return sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(), strict=True))
+    apart = ([0.0, -0.1, 0.3], [0.0, 0.1, 0.3])          # relative change along the normal: cos 1
+    both = [(1, KIND_PARTICLE, 2), (1, KIND_WALL, -5), (2, KIND_PARTICLE, 1), (2, KIND_WALL, -5)]
+    walls = [(1, KIND_WALL, -5), (2, KIND_WALL, -5)]
+    assert rows(*apart) == both
+    assert rows(*apart, CollisionParams(wall_pair_cos=1.5)) == walls
+    assert rows(*apart, CollisionParams(complete_contact_tol=2.0e-3)) == walls
+    leaning = ([0.0, -0.03, 0.3], [0.0, 0.03, 0.25])     # cos 0.77
+    assert rows(*leaning) == both
+    assert rows(*leaning, CollisionParams(wall_pair_cos=0.8)) == walls
+    assert rows([0.0, 0.03, 0.3], [0.0, -0.03, 0.3]) == walls   # towards each other
+
+
 def _pair(seed=0, dv1=None, dv2=None, kink=120.3, z2=0.0011, n=40):
     """Rod 1 (thin, along x) and rod 2 (thin, along y, z2 above it: at contact for 1.1 mm) moving together along x
     at 0.05 m/s, with optional velocity changes (m/s) at frame `kink`; 0.1 mm of noise on the measured centres."""

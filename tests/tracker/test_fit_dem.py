@@ -119,7 +119,7 @@ def test_wall_f1_target_at_low_noise(fitted):
 
 def test_collision_f1_target(fitted):
     """The issue's target F1 ≥ 0.9 for particle and wall collisions: met at 0.2 mm (particle 0.900, wall 0.911;
-    with this noise draw: over draws 0–3 the particle F1 at 0.2 mm is 0.865–0.912, see the strict xfail below)
+    with this noise draw: over draws 0–3 the particle F1 at 0.2 mm is 0.872–0.912, see the strict xfail below)
     and at 0.1 mm (0.922, 0.936), not at 0.3 mm (docs/trajectories.md)."""
     for noise in (1e-4, 2e-4):
         _, _, _, cm = fitted[noise]
@@ -154,8 +154,8 @@ def draws(drop, fitted, batches):
 
 def test_collision_scores_over_noise_draws(draws):
     """Measured over noise draws 0–3 (docs/trajectories.md): the target F1 ≥ 0.9 holds for particle and wall
-    collisions on every draw at 0.1 mm (particle 0.919–0.932, wall 0.928–0.944); mean particle F1 0.889 at
-    0.2 mm and 0.849 at 0.3 mm, wall 0.905 and 0.891; confusion ≤ 3 % on every draw."""
+    collisions on every draw at 0.1 mm (particle 0.919–0.932, wall 0.928–0.944); mean particle F1 0.890 at
+    0.2 mm and 0.851 at 0.3 mm, wall 0.905 and 0.891; confusion ≤ 3 % on every draw."""
     for cm in draws[1e-4]:
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
     for noise, pf, wf in ((2e-4, 0.885, 0.90), (3e-4, 0.845, 0.885)):
@@ -166,13 +166,13 @@ def test_collision_scores_over_noise_draws(draws):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.2 mm on every noise draw: particle F1 "
-                   "0.865-0.912 (mean 0.889), wall 0.893-0.911 (docs/trajectories.md, Shortfalls)")
+                   "0.872-0.912 (mean 0.890), wall 0.893-0.911 (docs/trajectories.md, Shortfalls)")
 def test_collision_f1_target_on_every_draw_at_0_2_mm(draws):
     for cm in draws[2e-4]:
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
 
 
-@pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.3 mm: particle F1 0.835-0.857 (mean 0.849), "
+@pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.3 mm: particle F1 0.843-0.857 (mean 0.851), "
                    "wall 0.889-0.893 over noise draws 0-3 (docs/trajectories.md, Shortfalls)")
 def test_collision_f1_target_at_0_3_mm(draws):
     for cm in draws[3e-4]:
@@ -298,6 +298,25 @@ def test_pair_scan_raises_particle_recall(drop, batches):
             assert on.particle_recall >= off.particle_recall + 0.01, noise
         else:
             assert on.particle_recall == off.particle_recall
+        assert on.particle_precision >= off.particle_precision
+        assert on.wall_f1 == off.wall_f1 and on.confusion <= off.confusion + 1e-12
+
+
+def test_wall_pairs_raise_particle_recall(drop, batches):
+    """Wall pairs (`CollisionParams.wall_pair_cos`): two wall hits of rods 2-2.5 mm apart whose relative velocity
+    change pushes them apart are a collision of the two as well. One true pair (two rows) each at 0.1 mm on
+    noise draw 1 (recall 0.896 → 0.909) and 0.2 mm on draw 1 (0.841 → 0.854), precision not lower, wall F1
+    unchanged, confusion not higher (over draws 0–3 mean particle F1 +0.0018 / +0.0018 / +0.0020 at 0.1 / 0.2 /
+    0.3 mm; at 0.3 mm the pair is on draw 0, recall 0.756 → 0.768)."""
+    from tracker.fit import assemble
+
+    exp, states, events = drop
+    for noise, seed in ((1e-4, 1), (2e-4, 1)):
+        fit, coll = assemble(batches[(noise, seed)], exp, collision_params=CollisionParams(wall_pair_cos=2.0))
+        _, off = score(exp, states, events, fit, coll)
+        fit, coll = assemble(batches[(noise, seed)], exp)
+        _, on = score(exp, states, events, fit, coll)
+        assert on.particle_recall >= off.particle_recall + 0.01, noise
         assert on.particle_precision >= off.particle_precision
         assert on.wall_f1 == off.wall_f1 and on.confusion <= off.confusion + 1e-12
 
