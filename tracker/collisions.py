@@ -141,6 +141,12 @@ class CollisionParams:
         whose relative velocity change points along the contact normal, pushing them apart, by at least this
         cosine are also a collision of the two (a particle row on each kink, beside its wall row); pairs best
         first, each event once. A value above 1 turns it off.
+    date_by_partner : bool
+        A particle row on a kink that stands for more collisions than this one (a wall hit, another rod) is
+        put at the time of its partner's kink, when that one stands for this collision alone: the second
+        partner's, the completion's and the wall probe's rows, and a pair's row whose kink also gets a wall row
+        (`pair_wall_tol`) while the mate's does not. One kink of two contacts lies between them; the partner's
+        dates the collision. Off: every row at its own kink's time.
     """
 
     wall_tol: float = 2.5e-3
@@ -163,6 +169,7 @@ class CollisionParams:
     second_wall_tol: float = 1.5e-3
     pair_scan_z: float = 3.5
     wall_pair_cos: float = 0.6
+    date_by_partner: bool = True
     pair_scan_local_z: float = 2.0
     pair_scan_split: float = 4.0
 
@@ -894,14 +901,18 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     cand = list(zip(np.where(res <= prm.momentum_tol, res, 1.0 + res)[ok].tolist(), ei[ok].tolist(),
                     ej[ok].tolist(), strict=True))
     cand.sort()
+    mate = np.full(n, -1, np.int64)
     for _, i, j in cand:
         if paired[i] or paired[j]:
             continue
         paired[i] = paired[j] = True
         partner[i], partner[j] = part[j], part[i]
+        mate[i], mate[j] = j, i
+    # the time of each kink's own row (`date_by_partner` moves some particle rows to their mate's kink)
+    row_time = frame.copy()
     # a second partner: an event left unpaired whose candidate pair is an event already paired with a third
     # rod (two contacts within time_tol are one kink at 100 fps): both collisions, the kink gets a second row
-    second_i, second_p = [], []
+    second_i, second_p, second_t = [], [], []
     if prm.second_partner:
         for _, i, j in cand:
             if paired[i] and paired[j]:
@@ -916,6 +927,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
             partner[b] = part[a]
             second_i.append(a)
             second_p.append(part[b])
+            second_t.append(frame[b] if prm.date_by_partner else frame[a])
 
     # ---- walls: an end cap within wall_tol of a wall, velocity change away from it. A moving wall is
     # taken at its closest approach within ±time_window frames of the event (the event time is known to
@@ -957,7 +969,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
     partner[free[w != 0]] = w[w != 0]
 
     # ---- wall pairs: two wall events of rods at contact whose relative velocity change pushes them apart
-    comp_i, comp_p = [], []
+    comp_i, comp_p, comp_t = [], [], []
     if prm.wall_pair_cos <= 1.0 and len(wei):
         rel_w = dv[wei] - dv[wej]
         push_w = np.sum(rel_w * wnrm, axis=1) / np.maximum(np.linalg.norm(rel_w, axis=1), 1e-300)
@@ -971,6 +983,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
             used[i] = used[j] = True
             comp_i += [i, j]
             comp_p += [int(part[j]), int(part[i])]
+            comp_t += [frame[i], frame[j]]
 
     # ---- completion: an event still without a partner whose rod is pushed away from a rod at contact that
     # has an event of its own within time_tol, already taken by a wall or by a third rod (one kink of that rod
@@ -995,6 +1008,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
             far_pair[b] = g_ > prm.contact_tol
             comp_i.append(a)
             comp_p.append(part[b])
+            comp_t.append(frame[b] if prm.date_by_partner else frame[a])
     ev_frames = {int(p): frame[part == p] for p in np.unique(part)}     # sorted: events by particle, frame
     probe_rows = _probe_partners(prm, experiment, tracks, grid, ev_frames, part, frame, dv, cen, ax, mass, dia,
                                  half_seg, np.flatnonzero((kind == KIND_PARTICLE) & ~paired))
@@ -1007,6 +1021,7 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         for b, a_id, tau in wall_rows:
             comp_i.append(int(b))
             comp_p.append(a_id)
+            comp_t.append(tau if prm.date_by_partner else frame[b])
         probe_rows = probe_rows + wall_rows
     # ---- joint pair-impulse scan: two tracks at contact where neither has an event or a row
     busy = dict(ev_frames)
@@ -1024,24 +1039,32 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         both = np.flatnonzero(paired & ~far_pair)
         w2 = wall_hits(both, 90.0 - 1e-9, prm.pair_wall_tol)
         extra, extra_wall = both[w2 != 0], w2[w2 != 0]
+        if prm.date_by_partner:
+            # a pair's kink that is a wall hit too: its particle row at the time of the mate's kink, when that
+            # one stands for the pair alone
+            walled_pair = np.zeros(n, bool)
+            walled_pair[extra] = True
+            m = mate[extra]
+            ok_ = (m >= 0) & ~walled_pair[np.maximum(m, 0)]
+            row_time[extra[ok_]] = frame[m[ok_]]
     if prm.second_wall_angle > 0:
         walled = np.flatnonzero(kind == KIND_WALL)
         w3 = wall_hits(walled, prm.second_wall_angle, prm.second_wall_tol, exclude=partner[walled])
         extra = np.concatenate([extra, walled[w3 != 0]])
         extra_wall = np.concatenate([extra_wall, w3[w3 != 0]])
-    second_i, second_p = second_i + comp_i, second_p + comp_p
-    if second_i:
-        extra = np.concatenate([extra, np.array(second_i, np.int64)])
-        extra_wall = np.concatenate([extra_wall, np.array(second_p, np.int64)])
-        extra_kind = np.concatenate([np.full(len(extra) - len(second_i), KIND_WALL, np.int8),
-                                     np.full(len(second_i), KIND_PARTICLE, np.int8)])
-    else:
-        extra_kind = np.full(len(extra), KIND_WALL, np.int8)
+    # the extra rows: wall rows at their kink's time, particle rows (second partners, completions, wall
+    # probes, wall pairs) at the time `second_t` gives
+    second_i, second_p, second_t = second_i + comp_i, second_p + comp_p, second_t + comp_t
+    extra_time = np.concatenate([frame[extra], np.array(second_t, np.float64)])
+    extra_kind = np.concatenate([np.full(len(extra), KIND_WALL, np.int8), np.full(len(second_i), KIND_PARTICLE,
+                                                                               np.int8)])
+    extra = np.concatenate([extra, np.array(second_i, np.int64)])
+    extra_wall = np.concatenate([extra_wall, np.array(second_p, np.int64)])
     if len(extra) or probe_rows or scan_rows:
         pr = np.array([(a_id, tau, part[b]) for b, a_id, tau in probe_rows] + scan_rows,
                       dtype=np.float64).reshape(-1, 3)
         part = np.concatenate([part, part[extra], pr[:, 0].astype(np.int64)])
-        frame = np.concatenate([frame, frame[extra], pr[:, 1]])
+        frame = np.concatenate([row_time, extra_time, pr[:, 1]])
         kind = np.concatenate([kind, extra_kind, np.full(len(pr), KIND_PARTICLE, np.int8)])
         partner = np.concatenate([partner, extra_wall, pr[:, 2].astype(np.int64)])
         o = np.lexsort((frame, part))

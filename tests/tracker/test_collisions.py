@@ -197,8 +197,12 @@ def test_a_rod_hit_at_a_wall_gets_both_collisions():
     ev = events([(1, 200.0, dv1, [0, 0, z1], [1, 0, 0], 1),
                  (2, 200.4, dv2, [0, 0, z1 + 0.0011], [0, 1, 0], 2)])
     out = classify_events(ev, static())      # momenta do not cancel (a third body): paired by the push
-    rows = sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(), strict=True))
-    assert rows == [(1, KIND_PARTICLE, 2), (1, KIND_WALL, -5), (2, KIND_PARTICLE, 1)]
+    rows = sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(),
+                      out["frame"].tolist(), strict=True))
+    # rod 1's kink is both hits: its particle row at rod 2's time, which dates the contact (date_by_partner)
+    assert rows == [(1, KIND_PARTICLE, 2, 200.4), (1, KIND_WALL, -5, 200.0), (2, KIND_PARTICLE, 1, 200.4)]
+    off = classify_events(ev, static(), params=CollisionParams(date_by_partner=False))
+    assert sorted(off["frame"].tolist()) == [200.0, 200.0, 200.4]
     out = classify_events(ev, static(), params=CollisionParams(pair_wall_tol=0.0))
     assert len(out) == 2 and set(out["kind"].tolist()) == {KIND_PARTICLE}
 
@@ -235,6 +239,9 @@ def test_one_kink_hit_by_two_rods_gets_both_partners():
     assert out["kind"].tolist() == [KIND_PARTICLE] * 4
     assert sorted(out["partner"][:2].tolist()) == [2, 3]
     assert out["partner"][2:].tolist() == [1, 1]
+    # rod 1's two rows: the first at its own kink's time, the second partner's at that partner's time
+    second = int(out["partner"][1])
+    assert out["frame"][:2].tolist() == [400.0, {2: 400.4, 3: 400.9}[second]]
     off = classify_events(events(rows), static(), params=CollisionParams(second_partner=False,
                                                                          complete_partners=False))
     assert off["particle"].tolist() == [1, 2, 3]
@@ -268,7 +275,13 @@ def test_partner_completion_of_a_wall_event():
     out = classify_events(events(_wall_and_lone(up)), static(), params=CollisionParams(momentum_tol=0.1))
     rows = sorted(zip(out["particle"].tolist(), out["kind"].tolist(), out["partner"].tolist(), strict=True))
     assert rows == [(1, KIND_PARTICLE, 2), (1, KIND_WALL, -5), (2, KIND_PARTICLE, 1)]
-    np.testing.assert_allclose(sorted(out["frame"][out["particle"] == 1]), [200.0, 200.0])
+    # rod 1's kink stands for the wall hit and the contact: its particle row takes rod 2's time (date_by_partner)
+    p1 = out["particle"] == 1
+    assert out["frame"][p1 & (out["kind"] == KIND_PARTICLE)].tolist() == [201.0]
+    assert out["frame"][p1 & (out["kind"] == KIND_WALL)].tolist() == [200.0]
+    off = classify_events(events(_wall_and_lone(up)), static(),
+                          params=CollisionParams(momentum_tol=0.1, date_by_partner=False))
+    np.testing.assert_allclose(sorted(off["frame"][off["particle"] == 1]), [200.0, 200.0])
     down = [0.0, -0.03, 0.02]                # towards rod 1: not a push from it
     out = classify_events(events(_wall_and_lone(down)), static())
     assert sorted(zip(out["particle"].tolist(), out["partner"].tolist())) == [(1, -5), (2, PARTNER_UNKNOWN)]

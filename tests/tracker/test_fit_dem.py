@@ -118,7 +118,7 @@ def test_wall_f1_target_at_low_noise(fitted):
 
 
 def test_collision_f1_target(fitted):
-    """The issue's target F1 ≥ 0.9 for particle and wall collisions: met at 0.2 mm (particle 0.900, wall 0.911;
+    """The issue's target F1 ≥ 0.9 for particle and wall collisions: met at 0.2 mm (particle 0.907, wall 0.911;
     with this noise draw: over draws 0–3 the particle F1 at 0.2 mm is 0.872–0.912, see the strict xfail below)
     and at 0.1 mm (0.922, 0.936), not at 0.3 mm (docs/trajectories.md)."""
     for noise in (1e-4, 2e-4):
@@ -154,25 +154,26 @@ def draws(drop, fitted, batches):
 
 def test_collision_scores_over_noise_draws(draws):
     """Measured over noise draws 0–3 (docs/trajectories.md): the target F1 ≥ 0.9 holds for particle and wall
-    collisions on every draw at 0.1 mm (particle 0.919–0.932, wall 0.928–0.944); mean particle F1 0.890 at
-    0.2 mm and 0.851 at 0.3 mm, wall 0.905 and 0.891; confusion ≤ 3 % on every draw."""
+    collisions on every draw at 0.1 mm (particle 0.919–0.932, wall 0.928–0.944); mean particle F1 0.892 at
+    0.2 mm and 0.857 at 0.3 mm, wall 0.905 and 0.891; confusion ≤ 3.1 % on every draw (0.84–3.07 %; the issue asks
+    ≤ 5 %)."""
     for cm in draws[1e-4]:
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
-    for noise, pf, wf in ((2e-4, 0.885, 0.90), (3e-4, 0.845, 0.885)):
+    for noise, pf, wf in ((2e-4, 0.888, 0.90), (3e-4, 0.852, 0.885)):
         print(noise, [f"{cm.particle_f1:.3f}/{cm.wall_f1:.3f}" for cm in draws[noise]])
         assert np.mean([cm.particle_f1 for cm in draws[noise]]) >= pf, noise
         assert np.mean([cm.wall_f1 for cm in draws[noise]]) >= wf, noise
-    assert max(cm.confusion for d in draws.values() for cm in d) <= 0.03
+    assert max(cm.confusion for d in draws.values() for cm in d) <= 0.031
 
 
 @pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.2 mm on every noise draw: particle F1 "
-                   "0.872-0.912 (mean 0.890), wall 0.893-0.911 (docs/trajectories.md, Shortfalls)")
+                   "0.872-0.912 (mean 0.892), wall 0.893-0.911 (docs/trajectories.md, Shortfalls)")
 def test_collision_f1_target_on_every_draw_at_0_2_mm(draws):
     for cm in draws[2e-4]:
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
 
 
-@pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.3 mm: particle F1 0.843-0.857 (mean 0.851), "
+@pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.3 mm: particle F1 0.849-0.866 (mean 0.857), "
                    "wall 0.889-0.893 over noise draws 0-3 (docs/trajectories.md, Shortfalls)")
 def test_collision_f1_target_at_0_3_mm(draws):
     for cm in draws[3e-4]:
@@ -318,6 +319,25 @@ def test_wall_pairs_raise_particle_recall(drop, batches):
         _, on = score(exp, states, events, fit, coll)
         assert on.particle_recall >= off.particle_recall + 0.01, noise
         assert on.particle_precision >= off.particle_precision
+        assert on.wall_f1 == off.wall_f1 and on.confusion <= off.confusion + 1e-12
+
+
+def test_dating_by_the_partner_raises_particle_f1(drop, batches):
+    """`CollisionParams.date_by_partner`: a particle row on a kink that also stands for a wall hit or another rod
+    takes the time of its partner's kink. The same rows, fewer of them more than 2 frames from their truth: at
+    0.3 mm on noise draw 2 particle recall 0.793 → 0.805 and precision 0.922 → 0.936, on draw 3 0.805 → 0.811 and
+    0.917 → 0.924; wall F1 unchanged, confusion not higher (over draws 0–3 mean particle F1 +0.000 / +0.0016 /
+    +0.0065 at 0.1 / 0.2 / 0.3 mm; the whole drop −0.0008 to +0.0019)."""
+    from tracker.fit import assemble
+
+    exp, states, events = drop
+    for seed in (2, 3):
+        fit, off_coll = assemble(batches[(3e-4, seed)], exp, collision_params=CollisionParams(date_by_partner=False))
+        _, off = score(exp, states, events, fit, off_coll)
+        fit, on_coll = assemble(batches[(3e-4, seed)], exp)
+        _, on = score(exp, states, events, fit, on_coll)
+        assert len(on_coll) == len(off_coll)
+        assert on.particle_recall >= off.particle_recall + 0.005 and on.particle_precision >= off.particle_precision
         assert on.wall_f1 == off.wall_f1 and on.confusion <= off.confusion + 1e-12
 
 
