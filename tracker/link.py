@@ -1112,7 +1112,15 @@ def _summarise(frame, particle, is3d, stubs, swaps, seconds, corrected=0) -> Lin
     )
 
 
-def track_experiment(path: str | os.PathLike, *, memory: int = 30, max_speed: float | None = None,
+#: The tracking stage's cap on the link gates, m/s (`track_experiment`, ``rodtrack track --max-speed``): a rod may
+#: lie at most gate_min + this · Δt from its track's prediction. Rods of these experiments move below it (the full
+#: mixture drop: 1.19 m/s at most, in the heating); without a cap, one wrong link widens a track's gates (they
+#: scale with its speed) and lets it jump from rod to rod: on the full drop's detected rods the cap takes the
+#: identity switches from 461 to 280 and the velocity error from 428 % to 239 % (docs/tracking.md).
+STAGE_MAX_SPEED = 1.5
+
+
+def track_experiment(path: str | os.PathLike, *, memory: int = 30, max_speed: float | None = STAGE_MAX_SPEED,
                      min_length: int | None = None, force: bool = False,
                      correct_pairings: bool = False, single_view: bool = False) -> LinkSummary:
     """The ``rodtrack track`` stage: link ``/rods`` of an experiment file and write it back.
@@ -1128,7 +1136,8 @@ def track_experiment(path: str | os.PathLike, *, memory: int = 30, max_speed: fl
         Experiment file with ``/rods`` (and the root attribute ``fps``).
     memory, max_speed : optional
         See `link_rods`. The stage's memory is 30 frames (`link_rods`: 5): detected rods drop out of
-        reconstruction for runs of frames far longer than 5 (docs/tracking.md).
+        reconstruction for runs of frames far longer than 5; its gates are capped at `STAGE_MAX_SPEED`
+        (`link_rods`: no cap; None here: no cap) (docs/tracking.md).
     min_length : int, optional
         Shortest track kept, in 3D rods; None: the default of `link_rods` (3).
     force : bool

@@ -143,3 +143,18 @@ def test_command_defaults_are_memory_30_without_single_view_linking(exp_file):
     linked = store.read_table(path, "rods")
     sv = ~np.isfinite(rods["p1"][:, 0])
     assert np.all(linked["particle"][sv] == -1) and np.all(linked["particle"][~sv] >= 0)
+
+
+def test_the_stage_caps_the_gates_by_default(exp_file):
+    """`rodtrack track` and the pipeline cap the link gates at STAGE_MAX_SPEED (`link_rods` itself does not);
+    ``--max-speed 0`` removes the cap. On the full drop's detected rods the cap takes the identity switches
+    from 461 to 280 (docs/tracking.md)."""
+    from tracker.link import STAGE_MAX_SPEED
+    from tracker.pipeline import TrackOptions
+
+    path, _, _ = exp_file
+    assert TrackOptions().max_speed == STAGE_MAX_SPEED == 1.5
+    assert main(["track", str(path), "--quiet", "--force"]) == 0
+    assert store.group_attrs(path, "rods")["link_parameters"]["max_speed"] == STAGE_MAX_SPEED
+    assert main(["track", str(path), "--quiet", "--force", "--max-speed", "0"]) == 0
+    assert store.group_attrs(path, "rods")["link_parameters"]["max_speed"] is None

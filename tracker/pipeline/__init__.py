@@ -159,7 +159,8 @@ class ReconstructOptions:
 @dataclass(frozen=True)
 class TrackOptions:
     """Options of the tracking stage (``rodtrack track``): memory (frames a track may be missing),
-    max_speed (m/s, None: no cap), min_length (shortest track kept, frames; None: the default 3),
+    max_speed (cap of the link gates, m/s, default `tracker.link.STAGE_MAX_SPEED`; None: no cap),
+    min_length (shortest track kept, frames; None: the default 3),
     correct_pairings (replace rows whose endpoint pairing the tracks contradict, ``--correct-pairings``),
     single_view (also link single-view rods along their rays, ``--single-view``). The defaults (memory 30, no
     single-view linking) are those of ``rodtrack track``: on the full mixture drop's detected rods they give
@@ -167,7 +168,7 @@ class TrackOptions:
     """
 
     memory: int = 30
-    max_speed: float | None = None
+    max_speed: float | None = 1.5        # tracker.link.STAGE_MAX_SPEED (not imported here: numba)
     min_length: int | None = None
     correct_pairings: bool = False
     single_view: bool = False
