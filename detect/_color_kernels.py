@@ -46,6 +46,23 @@ def classify(image, lut, chan, bits, out):
             out[y, x] = lut[(b << b2) | (g << bits) | r]
 
 
+@njit(cache=True, nogil=True)
+def bright_background(image, labels, bright_min, out):
+    """Background pixels brighter than the wall: white objects and glare (`detect.color`'s second join).
+
+    image : (H, W, 3) uint8 BGR; labels : (H, W) uint8 classes (0 background); bright_min : the least sum of
+    B, G and R; out : (H, W) uint8, filled with 255 where labels is 0 and the sum exceeds `bright_min`, else 0.
+    """
+    h, w = labels.shape
+    for y in range(h):
+        for x in range(w):
+            v = np.uint8(0)
+            if labels[y, x] == 0:
+                if np.int32(image[y, x, 0]) + np.int32(image[y, x, 1]) + np.int32(image[y, x, 2]) > bright_min:
+                    v = np.uint8(255)
+            out[y, x] = v
+
+
 # --------------------------------------------------------------------------------------------------------
 # connected components of equal labels
 # --------------------------------------------------------------------------------------------------------

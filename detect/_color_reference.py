@@ -34,6 +34,12 @@ def classify(image: np.ndarray, lut: np.ndarray, chan: np.ndarray, bits: int) ->
     return lut[(b << (2 * bits)) | (g << bits) | r]
 
 
+def bright_background(image: np.ndarray, labels: np.ndarray, bright_min: float) -> np.ndarray:
+    """`_color_kernels.bright_background`: (H, W) uint8, 255 on background brighter than `bright_min`."""
+    bright = image.astype(np.int32).sum(axis=2) > bright_min
+    return np.where((labels == 0) & bright, 255, 0).astype(np.uint8)
+
+
 def label_components(labels: np.ndarray, active: np.ndarray, min_area: int, by_label: bool):
     """`_color_kernels.label_components` with scipy.ndimage.label: components numbered by their first pixel
     in raster order, pixels in raster order.

@@ -68,6 +68,17 @@ PRIOR_TOL = 5.0
 #: by the pixel classes: a lighter or shaded stretch) goes to that stretch's end when it is at least
 #: CONTINUE widths long, and 3 samples (on the mixing line from the local wall to the rod's colour, share ≥ 0.5).
 CONTINUE = 0.25
+#: A hidden end (one not refined as free) with its own class right past it on the axis (a rod of its colour
+#: there: the arm of a V found first ran past the apex, a same-colour rod across it) goes to where that class
+#: stops, when the stretch is at least OWN_RUN widths (and 3 px) long and the rod stays within the frame's
+#: longest rod with two free ends (`_own_run`, with the frame's rod lengths only).
+OWN_RUN = 0.5
+#: White objects and glare in front of rods (background brighter than GLARE times the wall's brightness,
+#: `_color_kernels.bright_background`) hide longer stretches than a rod does: a second join bridges gaps up
+#: to GLARE_GAP times the usual longest one that are at least GLARE_COVER on such pixels.
+GLARE = 1.3
+GLARE_GAP = 2.5
+GLARE_COVER = 0.5
 #: Longest component decomposed, in longest rods (a longer one is clutter and gives no rods).
 EXTENT = 5.0
 #: Columns of the table `detect_rods` returns.
@@ -386,6 +397,12 @@ class ColorDetector:
             p1, p2, lab, npix, wrms = _cut_long(p1, p2, lab, npix, wrms, limit)
         p1, p2, lab, npix, wrms = _k.join_pieces(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab, npix, wrms,
                                                  labels, widths, float(max_len or 0.0), JOIN_COS, max_gap, JOIN_COVER)
+        if GLARE_GAP > 0 and len(p1) > 1:
+            bright = np.empty(labels.shape, np.uint8)
+            _k.bright_background(image, labels, GLARE * float(np.sum(wall)), bright)
+            p1, p2, lab, npix, wrms = _k.join_pieces(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab, npix,
+                                                     wrms, bright, widths, float(max_len or 0.0), JOIN_COS,
+                                                     GLARE_GAP * max_gap, GLARE_COVER)
         w_exp = widths[lab]
         width0 = np.where(wrms > 0.5, np.minimum(wrms, 1.5 * w_exp), w_exp)
         rods = np.column_stack([p1, p2, width0]).astype(np.float64)
@@ -422,6 +439,8 @@ class ColorDetector:
                 both_free = (flags & 6) == 6
                 if both_free.sum() >= PRIOR_MIN:
                     lengths = np.sort(np.linalg.norm(q2 - q1, axis=1)[both_free])
+            if lengths is not None and OWN_RUN > 0:
+                q1, q2 = _own_run(q1, q2, flags, labels, lab, width, np.minimum(limit, lengths[-1] + PRIOR_TOL))
             q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths,
                                     dark=(image, wall) if DARK > 0 else None)
         if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0)):
@@ -586,6 +605,40 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
         e2 = np.where(use2, c2, e2)
     if share <= 0:
         e1 = e2 = np.zeros(m)
+    return q1 - e1[:, None] * u, q2 + e2[:, None] * u
+
+
+def _own_run(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: np.ndarray, lab: np.ndarray,
+             width: np.ndarray, top: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """Carry ends that are not free across their own class right past them.
+
+    Where two rods of one colour meet (a V whose arm found first ran on past the apex and took the other
+    arm's pixels, a T or a crossing), an end of the other rod stops inside its own class: the end is not
+    free, and no other object follows it for `_extend_hidden`. Each end not refined as free (bits 2 and 4 of
+    `refined`) whose axis sample 0.5 px past it is of the rod's class `lab` moves to where that class stops
+    along the axis (single missing samples bridged, at most 48 px), when the stretch is at least
+    max(3, OWN_RUN · width) px and the rod stays within `top` px (one value or one per rod; the second end
+    only within what the first left).
+    """
+    d = q2 - q1
+    ln = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    u = d / ln[:, None]
+    ts = np.arange(0.5, 48.0, 1.0)
+    h, w = labels.shape
+    top = np.broadcast_to(np.asarray(top, dtype=np.float64), ln.shape)
+    exts = []
+    for e, v, bit in ((q1, -u, 2), (q2, u, 4)):
+        x = np.rint(e[:, None, 0] + ts[None, :] * v[:, None, 0]).astype(np.int64)
+        y = np.rint(e[:, None, 1] + ts[None, :] * v[:, None, 1]).astype(np.int64)
+        inside = (x >= 0) & (y >= 0) & (x < w) & (y < h)
+        own = inside & (labels[np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)] == lab[:, None])
+        closed = _close_runs(own, 1)
+        stop = np.where(closed.all(axis=1), len(ts), np.argmin(closed, axis=1)).astype(np.float64)
+        ext = np.where(own[:, 0] & ((refined & bit) == 0), stop, 0.0)
+        exts.append(np.where(ext >= np.maximum(OWN_RUN * width, 3.0), ext, 0.0))
+    e1, e2 = exts
+    e1 = np.where(ln + e1 <= top, e1, 0.0)
+    e2 = np.where(ln + e1 + e2 <= top, e2, 0.0)
     return q1 - e1[:, None] * u, q2 + e2[:, None] * u
 
 

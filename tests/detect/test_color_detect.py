@@ -7,7 +7,7 @@ the issue's targets (recall and precision 99 %, median 0.5 px) are not reached y
 
 import numpy as np
 import pytest
-from detect_data import RED, free_red_rods, stack
+from detect_data import RED, WALL, free_red_rods, stack
 
 from detect.color import ColorDetector, detect_rods
 from detect.stage import aspect_ratios
@@ -326,3 +326,97 @@ def test_widths_of_free_rods_and_of_a_rod_along_a_black_one():
         ratio[i] = float(t["width"][ds[ib[0]]]) / apparent[i]
     assert all(abs(r - 1.0) <= 0.08 for r in ratio.values()), ratio
     assert ratio[4] >= 0.9  # the brown rod along the black one
+
+
+def _glare_scene(cover):
+    """A red rod drawn from x = 24 to 176 at y = 150 (7 px, round caps: silhouette 20.5-179.5) with a disc
+    of radius 24 around x = 100 drawn over it in the colour `cover` (BGR), a 44 px gap between its pieces,
+    longer than the longest join (4 w + 4 px)."""
+    import cv2
+
+    img = np.full((300, 300, 3), WALL, np.uint8)
+    cv2.line(img, (24, 150), (176, 150), RED, 7, cv2.LINE_AA)
+    cv2.circle(img, (100, 150), 24, cover, -1)
+    t = ColorDetector(default_palette())(img)
+    return sorted((float(a), float(b)) for a, b in zip(t["x1"], t["x2"], strict=True))
+
+
+def test_pieces_of_a_rod_behind_a_white_object_are_joined():
+    """A white object (glare, a white sphere) in front of a rod hides more of it than a rod can: the pieces
+    on either side join across it when half the gap is brighter than 1.3 times the wall (`GLARE`); before,
+    the gap was too long and read as background, so the rod came out as two pieces (20-76.5 and 123.5-180)."""
+    got = _glare_scene((255, 255, 255))
+    assert len(got) == 1
+    x1, x2 = sorted(got[0])
+    assert abs(x1 - 20.5) < 1.0
+    assert abs(x2 - 179.5) < 1.0
+
+
+def test_pieces_across_the_same_gap_of_bare_wall_stay_apart():
+    got = _glare_scene((152, 150, 145))
+    assert len(got) == 2
+
+
+def test_bright_background_matches_reference():
+    from detect import _color_kernels as K
+    from detect import _color_reference as R
+
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)
+    labels = rng.integers(0, 3, (40, 60), dtype=np.uint8)
+    out = np.empty(labels.shape, np.uint8)
+    for bright_min in (200.0, 450.0, 585.0):
+        K.bright_background(image, labels, bright_min, out)
+        ref = R.bright_background(image, labels, bright_min)
+        np.testing.assert_array_equal(out, ref)
+        assert out.any() and not out.all()
+    assert not np.any(out[labels != 0])
+
+
+def test_end_inside_its_own_class_goes_to_where_the_class_stops():
+    """`_own_run`: an end that is not free, with the rod's class right past it on the axis (a rod of its
+    colour there), moves to where that class stops; a free end, a stretch under 3 px or a rod that would grow
+    past the frame's longest do not move."""
+    from detect.color import _own_run
+
+    labels = np.zeros((100, 200), np.uint8)
+    labels[47:54, 10:91] = 1  # class 1 from x = 9.5 to 90.5 along y = 50
+    labels[47:54, 120:150] = 1
+    labels[47:54, 150:152] = 2  # 2 px of another class
+    q1 = np.array([[10.0, 50.0], [120.0, 50.0]])
+    q2 = np.array([[60.0, 50.0], [150.0, 50.0]])
+    lab = np.array([1, 1])
+    width = np.array([7.0, 7.0])
+    r1, r2 = _own_run(q1, q2, np.array([2, 2]), labels, lab, width, 200.0)  # first ends free
+    np.testing.assert_allclose(r1, q1)
+    assert abs(r2[0, 0] - 91.0) < 1e-9 and r2[0, 1] == 50.0  # to the end of the stretch (its last pixel's edge)
+    np.testing.assert_allclose(r2[1], q2[1])  # another class past the end: no move
+    r1, r2 = _own_run(q1, q2, np.array([6, 2]), labels, lab, width, 200.0)  # both ends free
+    np.testing.assert_allclose(r2[0], q2[0])
+    r1, r2 = _own_run(q1, q2, np.array([2, 2]), labels, lab, width, 70.0)  # longer than the frame's longest
+    np.testing.assert_allclose(r2[0], q2[0])
+    short = labels.copy()
+    short[47:54, 63:91] = 0  # only 3 px (x 60.5-62.5) of its class past the end: under max(3, 0.5 w) = 3.5 px
+    r1, r2 = _own_run(q1, q2, np.array([2, 2]), short, lab, width, 200.0)
+    np.testing.assert_allclose(r2[0], q2[0])
+    gap = labels.copy()
+    gap[:, 75] = 0  # one missing sample is bridged
+    r1, r2 = _own_run(q1, q2, np.array([2, 2]), gap, lab, width, 200.0)
+    assert abs(r2[0, 0] - 91.0) < 1e-9
+
+
+def test_rod_lying_across_another_ends_where_its_colour_stops():
+    """A red rod drawn on top of a blue one (silhouette from x = 20.5 to 107.5 at y = 250; the blue rod over
+    x 97-108): past the blue rod's near edge its own class goes on, so its end is not free, and no other
+    object follows on its axis. `_own_run` takes it to where its class stops (107.5); it stopped at the near
+    edge before (95.5, 12 px short)."""
+    import cv2
+
+    img = free_red_rods(500, 300, 60.0, 45)
+    cv2.rectangle(img, (97, 200), (108, 295), (126, 97, 40), -1)  # the blue rod
+    cv2.line(img, (24, 250), (104, 250), RED, 7, cv2.LINE_AA)
+    t = ColorDetector(default_palette())(img)
+    k = int(np.argmin(np.abs(t["y1"] - 250) + np.abs(t["y2"] - 250)))
+    xs = sorted([float(t["x1"][k]), float(t["x2"][k])])
+    assert abs(xs[0] - 20.5) < 1.0
+    assert abs(xs[1] - 107.5) < 1.0

@@ -544,7 +544,7 @@ def test_hidden_ends_kernel_matches_reference_on_drawn_ends(monkeypatch):
     assert abs(ends[40] - 120.5) < 1.5
     assert abs(ends[100] - 113.5) < 1.5
     assert 97.0 < ends[160] < 109.0
-    assert ends[220] < 106.0
+    assert abs(ends[220] - 107.5) < 1.0  # its silhouette's end on top of the blue rod (95.5 before `_own_run`)
 
 
 def test_hidden_ends_kernel_matches_reference_on_rendered_frames(monkeypatch, mixture_frames):
