@@ -71,7 +71,8 @@ CONTINUE = 0.25
 #: A hidden end (one not refined as free) with its own class right past it on the axis (a rod of its colour
 #: there: the arm of a V found first ran past the apex, a same-colour rod across it) goes to where that class
 #: stops, when the stretch is at least OWN_RUN widths (and 3 px) long and the rod stays within the frame's
-#: longest rod with two free ends (`_own_run`, with the frame's rod lengths only).
+#: longest rod with two free ends, or with `aspect` its longest projected length (`_own_run`; rods long
+#: enough to be reported only).
 OWN_RUN = 0.5
 #: White objects and glare in front of rods (background brighter than GLARE times the wall's brightness,
 #: `_color_kernels.bright_background`) hide longer stretches than a rod does: a second join bridges gaps up
@@ -439,8 +440,13 @@ class ColorDetector:
                 both_free = (flags & 6) == 6
                 if both_free.sum() >= PRIOR_MIN:
                     lengths = np.sort(np.linalg.norm(q2 - q1, axis=1)[both_free])
-            if lengths is not None and OWN_RUN > 0:
-                q1, q2 = _own_run(q1, q2, flags, labels, lab, width, np.minimum(limit, lengths[-1] + PRIOR_TOL))
+            if OWN_RUN > 0:
+                # within the frame's longest rod with two free ends, else the rod's longest projected length
+                top = np.minimum(limit, lengths[-1] + PRIOR_TOL) if lengths is not None else limit
+                # only rods long enough to be reported already (a sliver beside a rod of its colour stays one)
+                ln0 = np.linalg.norm(q2 - q1, axis=1)
+                top = np.where((ln0 >= self.min_length) & (ln0 >= 1.5 * width), top, 0.0)
+                q1, q2 = _own_run(q1, q2, flags, labels, lab, width, top)
             q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths,
                                     dark=(image, wall) if DARK > 0 else None)
         if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0)):
@@ -618,7 +624,7 @@ def _own_run(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: np.nda
     `refined`) whose axis sample 0.5 px past it is of the rod's class `lab` moves to where that class stops
     along the axis (single missing samples bridged, at most 48 px), when the stretch is at least
     max(3, OWN_RUN · width) px and the rod stays within `top` px (one value or one per rod; the second end
-    only within what the first left).
+    only within what the first left; an infinite `top`, no length known, moves nothing).
     """
     d = q2 - q1
     ln = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
@@ -626,6 +632,7 @@ def _own_run(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: np.nda
     ts = np.arange(0.5, 48.0, 1.0)
     h, w = labels.shape
     top = np.broadcast_to(np.asarray(top, dtype=np.float64), ln.shape)
+    top = np.where(np.isfinite(top), top, 0.0)
     exts = []
     for e, v, bit in ((q1, -u, 2), (q2, u, 4)):
         x = np.rint(e[:, None, 0] + ts[None, :] * v[:, None, 0]).astype(np.int64)

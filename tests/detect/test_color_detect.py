@@ -405,18 +405,25 @@ def test_end_inside_its_own_class_goes_to_where_the_class_stops():
     assert abs(r2[0, 0] - 91.0) < 1e-9
 
 
-def test_rod_lying_across_another_ends_where_its_colour_stops():
+@pytest.mark.parametrize("with_aspect", [False, True])
+def test_rod_lying_across_another_ends_where_its_colour_stops(with_aspect):
     """A red rod drawn on top of a blue one (silhouette from x = 20.5 to 107.5 at y = 250; the blue rod over
     x 97-108): past the blue rod's near edge its own class goes on, so its end is not free, and no other
     object follows on its axis. `_own_run` takes it to where its class stops (107.5); it stopped at the near
-    edge before (95.5, 12 px short)."""
+    edge before (95.5, 12 px short), with the frame's rod lengths (no aspect) and with aspect ratios (the free
+    end then at the capsule's tip, 21.5)."""
     import cv2
 
+    pal = default_palette()
+    aspect = None
+    if with_aspect:
+        aspect = np.zeros(len(pal))
+        aspect[pal.index("red")] = 80.0 / 7.0
     img = free_red_rods(500, 300, 60.0, 45)
     cv2.rectangle(img, (97, 200), (108, 295), (126, 97, 40), -1)  # the blue rod
     cv2.line(img, (24, 250), (104, 250), RED, 7, cv2.LINE_AA)
-    t = ColorDetector(default_palette())(img)
+    t = ColorDetector(pal, aspect=aspect)(img)
     k = int(np.argmin(np.abs(t["y1"] - 250) + np.abs(t["y2"] - 250)))
     xs = sorted([float(t["x1"][k]), float(t["x2"][k])])
-    assert abs(xs[0] - 20.5) < 1.0
+    assert abs(xs[0] - (21.5 if with_aspect else 20.5)) < 1.0
     assert abs(xs[1] - 107.5) < 1.0
