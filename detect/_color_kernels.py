@@ -38,12 +38,69 @@ def classify(image, lut, chan, bits, out):
     """
     h, w = out.shape
     b2 = 2 * bits
+    # the channel tables with their shifts folded in: one look-up and an or per channel
+    tb = np.empty(256, np.int32)
+    tg = np.empty(256, np.int32)
+    tr = np.empty(256, np.int32)
+    for v in range(256):
+        tb[v] = chan[0, v] << b2
+        tg[v] = chan[1, v] << bits
+        tr[v] = chan[2, v]
     for y in range(h):
+        row = image[y]
+        orow = out[y]
         for x in range(w):
-            b = chan[0, image[y, x, 0]]
-            g = chan[1, image[y, x, 1]]
-            r = chan[2, image[y, x, 2]]
-            out[y, x] = lut[(b << b2) | (g << bits) | r]
+            orow[x] = lut[tb[row[x, 0]] | tg[row[x, 1]] | tr[row[x, 2]]]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _median_sorted(v, n):
+    """Median of the first n values of the sorted array v (the mean of the two middle ones for even n)."""
+    h = n // 2
+    if n % 2 == 1:
+        return float(v[h])
+    return (float(v[h - 1]) + float(v[h])) / 2.0
+
+
+@njit(cache=True, nogil=True)
+def wall_colour(image, lut, chan, bits, step, out):
+    """The wall colour of `detect.color.estimate_wall`: the per-channel median of the background pixels
+    (class 0 through `lut` and `chan`, as `classify`) on the grid image[step // 2::step, step // 2::step]
+    whose grey level (B + G + R) is at least the median of theirs. Writes out (3,) float64 (B, G, R) and
+    returns the number of background grid pixels (out is left alone below 50).
+    """
+    h, w = image.shape[:2]
+    b2 = 2 * bits
+    s0 = step // 2
+    ny = (h - s0 + step - 1) // step if h > s0 else 0
+    nx = (w - s0 + step - 1) // step if w > s0 else 0
+    px = np.empty((ny * nx, 3), np.int64)
+    grey = np.empty(ny * nx, np.int64)
+    m = 0
+    for y in range(s0, h, step):
+        for x in range(s0, w, step):
+            b = image[y, x, 0]
+            g = image[y, x, 1]
+            r = image[y, x, 2]
+            if lut[(chan[0, b] << b2) | (chan[1, g] << bits) | chan[2, r]] == 0:
+                px[m, 0] = b
+                px[m, 1] = g
+                px[m, 2] = r
+                grey[m] = int(b) + int(g) + int(r)
+                m += 1
+    if m < 50:
+        return m
+    gs = np.sort(grey[:m])
+    med = _median_sorted(gs, m)
+    col = np.empty(m, np.int64)
+    for c in range(3):
+        k = 0
+        for i in range(m):
+            if grey[i] >= med:
+                col[k] = px[i, c]
+                k += 1
+        out[c] = _median_sorted(np.sort(col[:k]), k)
+    return m
 
 
 @njit(cache=True, nogil=True)
@@ -212,10 +269,12 @@ def gather_components(ids, n, labels, min_area):
         x0, y0, x1, y1: the component's pixel bounding box (inclusive).
     """
     h, w = ids.shape
-    # two passes over the frame, no frame-sized scratch: the first counts each component's pixels and ranks
-    # the components by their first pixel, the second writes the pixel lists (in raster order)
+    # no frame-sized scratch: a first pass over the frame counts each component's pixels, ranks the
+    # components by their first pixel and takes their boxes; the second writes the pixel lists (in raster
+    # order), over the kept components' boxes when they cover less than the frame
     count = np.zeros(n, np.int64)
     rank = np.full(n, -1, np.int64)
+    bx = np.empty((n, 4), np.int64)
     nseen = 0
     for y in range(h):
         for x in range(w):
@@ -224,6 +283,14 @@ def gather_components(ids, n, labels, min_area):
                 if rank[i] < 0:
                     rank[i] = nseen
                     nseen += 1
+                    bx[i, 0] = x
+                    bx[i, 1] = y
+                    bx[i, 2] = x
+                if x < bx[i, 0]:
+                    bx[i, 0] = x
+                if x > bx[i, 2]:
+                    bx[i, 2] = x
+                bx[i, 3] = y
                 count[i] += 1
     by_rank = np.empty(nseen, np.int64)
     for i in range(n):
@@ -242,10 +309,21 @@ def gather_components(ids, n, labels, min_area):
         if final[i] >= 0:
             comp_id[final[i]] = i
     boxes = np.empty((k, 4), np.int32)
-    boxes[:, 0] = w
-    boxes[:, 1] = h
-    boxes[:, 2] = -1
-    boxes[:, 3] = -1
+    area = 0
+    for f in range(k):
+        i = comp_id[f]
+        for j in range(4):
+            boxes[f, j] = bx[i, j]
+        area += (bx[i, 2] - bx[i, 0] + 1) * (bx[i, 3] - bx[i, 1] + 1)
+    if area < h * w:
+        # each component's box in raster order: its pixels in raster order
+        for f in range(k):
+            i = comp_id[f]
+            for y in range(bx[i, 1], bx[i, 3] + 1):
+                for x in range(bx[i, 0], bx[i, 2] + 1):
+                    if ids[y, x] == i:
+                        _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
+        return comp_label, start, xs, ys, comp_id, boxes
     for y in range(h):
         for x in range(w):
             i = ids[y, x]
@@ -254,13 +332,6 @@ def gather_components(ids, n, labels, min_area):
             f = final[i]
             if f >= 0:
                 _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
-                if x < boxes[f, 0]:
-                    boxes[f, 0] = x
-                if x > boxes[f, 2]:
-                    boxes[f, 2] = x
-                if y < boxes[f, 1]:
-                    boxes[f, 1] = y
-                boxes[f, 3] = y
     return comp_label, start, xs, ys, comp_id, boxes
 
 

@@ -26,6 +26,20 @@ def _seqsum(a: np.ndarray) -> float:
 # --------------------------------------------------------------------------------------------------------
 # classification and components
 # --------------------------------------------------------------------------------------------------------
+def wall_colour(image: np.ndarray, lut: np.ndarray, chan: np.ndarray, bits: int, step: int):
+    """`_color_kernels.wall_colour` (the former numpy body of `detect.color.estimate_wall`): (B, G, R)
+    float64 or None below 50 background grid pixels.
+    """
+    grid = np.ascontiguousarray(image[step // 2::step, step // 2::step]).reshape(-1, 3)
+    idx = (chan[0][grid[:, 0]] << (2 * bits)) | (chan[1][grid[:, 1]] << bits) | chan[2][grid[:, 2]]
+    bg = grid[lut[idx] == 0].astype(np.float64)
+    if len(bg) < 50:
+        return None
+    grey = bg.sum(axis=1)
+    bright = bg[grey >= np.median(grey)]
+    return np.median(bright, axis=0)
+
+
 def classify(image: np.ndarray, lut: np.ndarray, chan: np.ndarray, bits: int) -> np.ndarray:
     """`_color_kernels.classify`: (H, W) uint8 labels."""
     b = chan[0][image[..., 0]]

@@ -130,15 +130,14 @@ def estimate_wall(image: np.ndarray, lut: np.ndarray, *, bits: int = 5, gains: S
         B, G, R (0–255) of the frame as it is (before the gains); None when fewer than 50 grid pixels
         are background.
     """
-    grid = np.ascontiguousarray(image[step // 2::step, step // 2::step]).reshape(-1, 3)
-    chan = channel_tables(gains, bits)
-    idx = (chan[0][grid[:, 0]] << (2 * bits)) | (chan[1][grid[:, 1]] << bits) | chan[2][grid[:, 2]]
-    bg = grid[lut[idx] == 0].astype(np.float64)
-    if len(bg) < 50:
+    # one numba pass over the grid (`_color_kernels.wall_colour`; numpy reference:
+    # `_color_reference.wall_colour`, the former body of this function)
+    image = np.ascontiguousarray(image)
+    out = np.zeros(3)
+    if _k.wall_colour(image, np.ascontiguousarray(lut), channel_tables(gains, bits), int(bits), int(step),
+                      out) < 50:
         return None
-    grey = bg.sum(axis=1)
-    bright = bg[grey >= np.median(grey)]
-    return np.median(bright, axis=0)
+    return out
 
 
 class ColorDetector:

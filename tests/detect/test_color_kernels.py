@@ -37,6 +37,31 @@ def test_classify_matches_reference_with_gains():
     np.testing.assert_array_equal(chan1, np.tile(np.arange(256) >> 3, (3, 1)))
 
 
+def test_wall_colour_matches_reference():
+    """The wall colour kernel gives the numpy reference's medians exactly (odd and even counts, gains, the
+    grid's offset), and nothing below 50 background grid pixels."""
+    rng = np.random.default_rng(3)
+    for trial in range(12):
+        h, w = int(rng.integers(60, 200)), int(rng.integers(60, 260))
+        image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        image[rng.random((h, w)) < 0.5] = (150, 148, 140)  # a wall
+        lut = (rng.random(1 << 15) < 0.3).astype(np.uint8) * 3
+        chan = channel_tables(rng.uniform(0.6, 1.6, 3), 5)
+        step = int(rng.choice([4, 5, 8, 16]))
+        ref = R.wall_colour(image, lut, chan, 5, step)
+        out = np.zeros(3)
+        m = K.wall_colour(image, lut, chan, 5, step, out)
+        if ref is None:
+            assert m < 50
+        else:
+            assert m >= 50
+            np.testing.assert_array_equal(out, ref)
+    # too few background pixels: no wall
+    lut = np.ones(1 << 15, np.uint8)
+    assert K.wall_colour(image, lut, chan, 5, 4, out) == 0
+    assert R.wall_colour(image, lut, chan, 5, 4) is None
+
+
 def test_ridge_values_match_reference_and_dilate():
     """The ridge of a distance transform (the widths' fallback): kernel, scipy reference and the former
     cv2.dilate formulation pick the same pixels in the same order, also at the image border."""
@@ -325,10 +350,25 @@ def _rod_scene(seed, shape=(90, 130), n=9):
 
 @pytest.mark.parametrize("seed", range(4))
 def test_gather_components_of_opencv_labels_is_label_components(seed):
-    """OpenCV's labelling (any numbering) gathered by the kernel gives label_components' exact output."""
-    labels = _rod_scene(seed)
+    """OpenCV's labelling (any numbering) gathered by the kernel gives label_components' exact output,
+    both where the kept components' boxes cover less than the frame (their pixels read box by box) and
+    where a rod from corner to corner makes them cover more (one pass over the frame)."""
     active = np.zeros(256, bool)
     active[1:4] = True
+    k, _ = _check_gather(_rod_scene(seed), active)
+    assert k >= 1
+    rng = np.random.default_rng(seed)
+    short = _scene(rods=[(1 + j % 3, *rng.uniform(20, 140, 2), *rng.uniform(20, 100, 2), 5) for j in range(3)],
+                   seed=seed)
+    k, covered = _check_gather(short, active)
+    assert k >= 1 and covered < short.size  # read box by box
+    spanning = short.copy()
+    cv2.line(spanning, (0, 0), (spanning.shape[1] - 1, spanning.shape[0] - 1), 1, 3)
+    k, covered = _check_gather(spanning, active)
+    assert k >= 1 and covered >= spanning.size  # read in one pass over the frame
+
+
+def _check_gather(labels, active):
     mask = active[labels].astype(np.uint8)
     for algo in (cv2.CCL_SAUF, cv2.CCL_SPAGHETTI):  # raster-ordered and block-ordered numbering
         n, ids = cv2.connectedComponentsWithAlgorithm(mask, 8, cv2.CV_32S, algo)
@@ -338,7 +378,9 @@ def test_gather_components_of_opencv_labels_is_label_components(seed):
             np.testing.assert_array_equal(g, o)
         for g, r in zip(got, R.gather_components(ids, n, labels, 8), strict=True):
             np.testing.assert_array_equal(g, r)
-        assert len(got[1]) >= 3  # two components or more
+        boxes = got[5]
+        covered = int(((boxes[:, 2] - boxes[:, 0] + 1) * (boxes[:, 3] - boxes[:, 1] + 1)).sum())
+    return len(got[1]) - 1, covered
 
 
 def test_chamfer_distance_is_opencvs():
