@@ -529,14 +529,20 @@ def _pca(x, y, sel):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c, tight):
+def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, best_r, best_c, tight, wext, wmax):
     """The band sweep of `_scan` at one angle whose histogram is rows row0 .. row0 + ncls of `hist`, over
     the bands that start in lo - band + 1 .. hi; with `tight` per class only those that hold one of its
     points (a band without any scores <= 0, and `_scan` sweeps every bin when nothing scores above 0).
+    With `wext` (K,) int64 given (K > 0, only with `tight`), wmax (K, ncls) int64 receives per class the
+    most of its points in ceil(band) + wext[k] consecutive bins (its total where the class is not swept).
     """
     ncls = bands.shape[0]
     flank = 2
     nbins = hist.shape[1]
+    nw = wext.shape[0]
+    for k in range(nw):
+        for c in range(ncls):
+            wmax[k, c] = total[c]
     for c in range(ncls):
         nb = int(math.ceil(bands[c]))
         if nb <= 0 or total[c] <= best:
@@ -563,6 +569,14 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
         for q in range(q0, q1):
             acc += row[q]
             cum[q - q0 + 1] = acc
+        # the class's points all lie in bins q0 .. q1 - 1: windows clipped to them
+        end = q1 - q0
+        for kw in range(nw):
+            ww = nb + wext[kw]
+            top = 0
+            for k in range(end):
+                top = max(top, cum[min(k + ww, end)] - cum[k])
+            wmax[kw, c] = top
         # `inside` is a count: inside <= best exactly when inside <= floor(best), an integer comparison
         ibest = math.floor(best)
         for j in range(jlo, jhi + 1):
@@ -608,6 +622,8 @@ def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
     for i in range(n):
         total[slot[i]] += 1
         base[i] = slot[i] * nbins + off
+    noext = np.zeros(0, np.int64)
+    nomax = np.zeros((0, ncls), np.int64)
     for a in angles:
         nx = -math.sin(a)
         ny = math.cos(a)
@@ -625,7 +641,7 @@ def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
             lo = 0
             hi = nbins - 1
         best, best_a, best_r, best_c = _sweep(hist, 0, lo, hi, bands, total, cum, off, rmax, a,
-                                              best, best_a, best_r, best_c, not full)
+                                              best, best_a, best_r, best_c, not full, noext, nomax)
     return best, best_a, best_r, best_c
 
 
@@ -642,6 +658,120 @@ def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
     if best_c < 0 or best <= 0.0:
         return _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, True)
     return best, best_a, best_r, best_c
+
+
+#: Every COARSE_ANCHOR-th coarse angle is scanned first; the others are bounded from them (`_scan_coarse`).
+COARSE_ANCHOR = 3
+
+
+@njit(cache=True, nogil=True)
+def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
+    """`_scan` over equally spaced `angles` spanning 180° (the coarse pass), with the same result (the first
+    maximum over angle, class slot, bin), that skips the angles where no band can beat the best score.
+
+    The anchors (every `COARSE_ANCHOR`-th angle) are scanned first. A point at distance r <= rmax from the
+    centre moves across the lines by at most 2 r sin(|a' - a| / 2) from angle a to a', so a band of nb bins
+    at a' holds at most the points of some nb + ceil(4 rmax sin(|a' - a| / 2)) + 1 consecutive bins at a
+    (and a band's score is at most its points): each other angle is bounded by its two nearest anchors (the
+    angles wrap at 180°, where the bins only mirror). They are then scanned in the order of their bound,
+    highest first; one whose bound is below the best score (or equal, after the best's angle) is not.
+    When nothing scores above 0 the full sweep of `_scan` runs.
+    """
+    ncls = bands.shape[0]
+    n = dx.shape[0]
+    na = angles.shape[0]
+    per = COARSE_ANCHOR
+    if n == 0 or ncls == 0 or na < 2 * per or na % per != 0:
+        return _scan(dx, dy, slot, bands, angles, rmax, hist, cum)
+    step = math.pi / na
+    nbins = hist.shape[1]
+    off = 4 + int(math.ceil(bands.max()))
+    flat = hist.reshape(-1)
+    total = np.zeros(ncls, np.int64)
+    base = np.empty(n, np.int64)
+    for i in range(n):
+        total[slot[i]] += 1
+        base[i] = slot[i] * nbins + off
+    # the extra bins of the window for an anchor d steps away (1e-6 px for the rounding of the projections)
+    wext = np.empty(per - 1, np.int64)
+    for d in range(1, per):
+        wext[d - 1] = int(math.ceil(4.0 * rmax * math.sin(0.5 * d * step) + 1e-6)) + 1
+    wmax = np.empty((per - 1, ncls), np.int64)
+    nanch = na // per
+    amax = np.empty((nanch, per - 1, ncls), np.int64)
+    best = -1e18
+    best_a = 0.0
+    best_r = 0.0
+    best_c = -1
+    best_i = na
+    for j in range(nanch):
+        ia = j * per
+        s, sr, sc = _scan_one(dx, dy, base, angles[ia], rmax, flat, hist, bands, total, cum, off, best,
+                              wext, wmax)
+        amax[j] = wmax
+        if sc >= 0:
+            best = s
+            best_a = angles[ia]
+            best_r = sr
+            best_c = sc
+            best_i = ia
+    bound = np.full(na, -1, np.int64)
+    for ia in range(na):
+        d = ia % per
+        if d == 0:
+            continue
+        jl = ia // per
+        jr = (jl + 1) % nanch
+        u = 0
+        for c in range(ncls):
+            if bands[c] <= 0:
+                continue
+            u = max(u, min(amax[jl, d - 1, c], amax[jr, per - d - 1, c]))
+        bound[ia] = u
+    order = np.argsort(-bound, kind="mergesort")
+    none_e = np.zeros(0, np.int64)
+    none_m = np.zeros((0, ncls), np.int64)
+    for ia in order:
+        if bound[ia] < 0 or bound[ia] < best:
+            break
+        if bound[ia] <= best and ia > best_i:
+            continue
+        # an angle before the best one wins a tie: its sweep starts just below the best score
+        thr = np.nextafter(best, -np.inf) if ia < best_i else best
+        s, sr, sc = _scan_one(dx, dy, base, angles[ia], rmax, flat, hist, bands, total, cum, off, thr,
+                              none_e, none_m)
+        if sc >= 0:
+            best = s
+            best_a = angles[ia]
+            best_r = sr
+            best_c = sc
+            best_i = ia
+    if best_c < 0 or best <= 0.0:
+        return _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, True)
+    return best, best_a, best_r, best_c
+
+
+@njit(cache=True, nogil=True)
+def _scan_one(dx, dy, base, a, rmax, flat, hist, bands, total, cum, off, thr, wext, wmax):
+    """One angle of `_scan_bins` (tight sweep) above the score `thr`: (score, offset, class slot), slot -1
+    when no band scores above `thr`; wext, wmax as in `_sweep`.
+    """
+    nbins = hist.shape[1]
+    nx = -math.sin(a)
+    ny = math.cos(a)
+    lo = nbins
+    hi = -1
+    n = dx.shape[0]
+    for i in range(n):
+        b = int(dx[i] * nx + dy[i] * ny + rmax)
+        flat[base[i] + b] += 1
+        lo = min(lo, b)
+        hi = max(hi, b)
+    if n > 0:
+        lo += off
+        hi += off
+    s, sa, sr, sc = _sweep(hist, 0, lo, hi, bands, total, cum, off, rmax, a, thr, 0.0, 0.0, -1, True, wext, wmax)
+    return s, sr, sc
 
 
 @njit(cache=True, nogil=True)
@@ -681,7 +811,7 @@ def _best_line(x, y, cls, sel, cidx, bands):
         dx[j] = x[sub[j]] - x0
         dy[j] = y[sub[j]] - y0
         sl[j] = cidx[cls[sub[j]]]
-    s, a, r, c = _scan(dx, dy, sl, bands, coarse, rmax, hist, cum)
+    s, a, r, c = _scan_coarse(dx, dy, sl, bands, coarse, rmax, hist, cum)
     if c < 0:
         return s, 0.0, 0.0, c
     # the fine pass only sees points that a line within 5° of the coarse one can hold in its band

@@ -455,6 +455,11 @@ def test_scan_matches_full_sweep_and_reference():
                             np.zeros(nbins + 1, np.int64), True)
         ref = R._scan(x, y, cls, idx, cidx, bands, angles, x0, y0, rmax, nbins)
         assert got == full
+        # the coarse pass that skips the angles its anchors bound below the best (angles wrapping at 180°):
+        # the same answer
+        hist2 = np.zeros((3, nbins), np.int32)
+        assert K._scan_coarse(dx, dy, slot, bands, angles, rmax, hist2, np.zeros(nbins + 1, np.int64)) == got
+        assert not hist2.any()
         assert got[3] == ref[3] and got[1] == ref[1]
         assert got[0] == pytest.approx(ref[0]) and got[2] == pytest.approx(ref[2])
     # no points: the full sweep's answer (no class)
