@@ -599,6 +599,27 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
     return best, best_a, best_r, best_c
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _fill_angle(dx, dy, base, a, rmax, flat, off, nbins):
+    """Add the points at (dx, dy) to the flat histogram at angle `a` (each point's row start in `base`);
+    returns the lowest and highest bin filled, shifted by `off` (nbins, -1 without points).
+    """
+    nx = -math.sin(a)
+    ny = math.cos(a)
+    lo = nbins
+    hi = -1
+    n = dx.shape[0]
+    for i in range(n):
+        b = int(dx[i] * nx + dy[i] * ny + rmax)
+        flat[base[i] + b] += 1
+        lo = min(lo, b)
+        hi = max(hi, b)
+    if n > 0:
+        lo += off
+        hi += off
+    return lo, hi
+
+
 @njit(cache=True, nogil=True)
 def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
     """Best (score, angle, offset, class slot) over `angles` and classes of points at (dx, dy) from the
@@ -625,18 +646,7 @@ def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
     noext = np.zeros(0, np.int64)
     nomax = np.zeros((0, ncls), np.int64)
     for a in angles:
-        nx = -math.sin(a)
-        ny = math.cos(a)
-        lo = nbins
-        hi = -1
-        for i in range(n):
-            b = int(dx[i] * nx + dy[i] * ny + rmax)
-            flat[base[i] + b] += 1
-            lo = min(lo, b)
-            hi = max(hi, b)
-        if n > 0:
-            lo += off
-            hi += off
+        lo, hi = _fill_angle(dx, dy, base, a, rmax, flat, off, nbins)
         if full:
             lo = 0
             hi = nbins - 1
@@ -756,20 +766,7 @@ def _scan_one(dx, dy, base, a, rmax, flat, hist, bands, total, cum, off, thr, we
     """One angle of `_scan_bins` (tight sweep) above the score `thr`: (score, offset, class slot), slot -1
     when no band scores above `thr`; wext, wmax as in `_sweep`.
     """
-    nbins = hist.shape[1]
-    nx = -math.sin(a)
-    ny = math.cos(a)
-    lo = nbins
-    hi = -1
-    n = dx.shape[0]
-    for i in range(n):
-        b = int(dx[i] * nx + dy[i] * ny + rmax)
-        flat[base[i] + b] += 1
-        lo = min(lo, b)
-        hi = max(hi, b)
-    if n > 0:
-        lo += off
-        hi += off
+    lo, hi = _fill_angle(dx, dy, base, a, rmax, flat, off, hist.shape[1])
     s, sa, sr, sc = _sweep(hist, 0, lo, hi, bands, total, cum, off, rmax, a, thr, 0.0, 0.0, -1, True, wext, wmax)
     return s, sr, sc
 
