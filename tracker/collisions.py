@@ -168,10 +168,10 @@ class CollisionParams:
     second_wall_angle: float = 65.0
     second_wall_tol: float = 1.5e-3
     pair_scan_z: float = 3.5
-    wall_pair_cos: float = 0.6
-    date_by_partner: bool = True
     pair_scan_local_z: float = 2.0
     pair_scan_split: float = 4.0
+    wall_pair_cos: float = 0.6
+    date_by_partner: bool = True
 
     def __post_init__(self) -> None:
         for name in ("wall_tol", "pair_wall_tol", "contact_tol", "complete_contact_tol", "time_tol", "momentum_tol",
@@ -975,8 +975,8 @@ def classify_events(events: Table, experiment: Experiment, *, params: CollisionP
         push_w = np.sum(rel_w * wnrm, axis=1) / np.maximum(np.linalg.norm(rel_w, axis=1), 1e-300)
         both_wall = (kind[wei] == KIND_WALL) & (kind[wej] == KIND_WALL)
         used = np.zeros(n, bool)
-        for q in np.flatnonzero(both_wall & (push_w >= prm.wall_pair_cos))[np.argsort(-push_w[both_wall & (
-                push_w >= prm.wall_pair_cos)], kind="stable")]:
+        sel = np.flatnonzero(both_wall & (push_w >= prm.wall_pair_cos))
+        for q in sel[np.argsort(-push_w[sel], kind="stable")]:       # the strongest push first
             i, j = int(wei[q]), int(wej[q])
             if used[i] or used[j]:
                 continue
