@@ -600,6 +600,20 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _slot_rows(slot, ncls, nbins, off):
+    """Points per class slot, and each point's row start (plus `off`) in the flat (ncls, nbins) histogram:
+    the increments in the loop over the points then need one index (about 2 x faster than hist[slot[i], b]).
+    """
+    n = slot.shape[0]
+    total = np.zeros(ncls, np.int64)
+    base = np.empty(n, np.int64)
+    for i in range(n):
+        total[slot[i]] += 1
+        base[i] = slot[i] * nbins + off
+    return total, base
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _fill_angle(dx, dy, base, a, rmax, flat, off, nbins):
     """Add the points at (dx, dy) to the flat histogram at angle `a` (each point's row start in `base`);
     returns the lowest and highest bin filled, shifted by `off` (nbins, -1 without points).
@@ -634,15 +648,8 @@ def _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, full):
     best_c = -1
     nbins = hist.shape[1]
     off = 4 + int(math.ceil(bands.max()))
-    n = dx.shape[0]
-    total = np.zeros(ncls, np.int64)
-    # the histogram as one flat array, each point's row start (plus `off`) computed once: the increments
-    # in the loop over the points then need one index (about 2 x faster than hist[slot[i], b])
     flat = hist.reshape(-1)
-    base = np.empty(n, np.int64)
-    for i in range(n):
-        total[slot[i]] += 1
-        base[i] = slot[i] * nbins + off
+    total, base = _slot_rows(slot, ncls, nbins, off)
     noext = np.zeros(0, np.int64)
     nomax = np.zeros((0, ncls), np.int64)
     for a in angles:
@@ -697,11 +704,7 @@ def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
     nbins = hist.shape[1]
     off = 4 + int(math.ceil(bands.max()))
     flat = hist.reshape(-1)
-    total = np.zeros(ncls, np.int64)
-    base = np.empty(n, np.int64)
-    for i in range(n):
-        total[slot[i]] += 1
-        base[i] = slot[i] * nbins + off
+    total, base = _slot_rows(slot, ncls, nbins, off)
     # the extra bins of the window for an anchor d steps away (1e-6 px for the rounding of the projections)
     wext = np.empty(per - 1, np.int64)
     for d in range(1, per):
