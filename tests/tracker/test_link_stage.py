@@ -149,11 +149,12 @@ def test_the_stage_caps_the_gates_by_default(exp_file):
     """`rodtrack track` and the pipeline cap the link gates at STAGE_MAX_SPEED (`link_rods` itself does not);
     ``--max-speed 0`` removes the cap. On the full drop's detected rods the cap takes the identity switches
     from 461 to 280 (docs/tracking.md)."""
+    from tracker.commands._common import MAX_SPEED
     from tracker.link import STAGE_MAX_SPEED
     from tracker.pipeline import TrackOptions
 
     path, _, _ = exp_file
-    assert TrackOptions().max_speed == STAGE_MAX_SPEED == 1.5
+    assert TrackOptions().max_speed == STAGE_MAX_SPEED == MAX_SPEED == 1.5
     assert main(["track", str(path), "--quiet", "--force"]) == 0
     assert store.group_attrs(path, "rods")["link_parameters"]["max_speed"] == STAGE_MAX_SPEED
     assert main(["track", str(path), "--quiet", "--force", "--max-speed", "0"]) == 0

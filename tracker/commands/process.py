@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from tracker.commands._common import existing_file, frame_range
+from tracker.commands._common import add_max_speed, existing_file, frame_range, max_speed
 
 HELP = "all stages: two cameras' frames to trajectories, collisions and report"
 DESCRIPTION = """\
@@ -66,9 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="image size for calibration formats that do not store it (default 1280x960)")
     g = p.add_argument_group("track (rodtrack track)")
     g.add_argument("--memory", type=int, default=30, help="frames a track may be missing")
-    g.add_argument("--max-speed", type=float, default=1.5,
-                   help="cap of the link gates, m/s: a rod lies at most this x the time since its track's "
-                        "last row (plus 1 mm or so) from the track's prediction (default 1.5; 0: no cap)")
+    add_max_speed(g)
     g.add_argument("--min-length", type=int, default=None, help="shortest track kept, frames (default 3)")
     g.add_argument("--correct-pairings", action="store_true",
                    help="replace rods whose endpoint pairing the tracks contradict by the other pairing")
@@ -142,7 +140,7 @@ def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
                                 frame_range=frame_range(args.frame_range)),
         "reconstruct": ReconstructOptions(world=args.world, cams=cams, joint=args.joint, gate=args.gate,
                                           no_match_cost=args.no_match_cost, image_size=_image_size(args.image_size)),
-        "track": TrackOptions(memory=args.memory, max_speed=args.max_speed or None, min_length=args.min_length,
+        "track": TrackOptions(memory=args.memory, max_speed=max_speed(args), min_length=args.min_length,
                               correct_pairings=args.correct_pairings, single_view=args.single_view),
         "fit": _fit_params(args),
         "collisions": CollisionParams() if args.wall_tol is None else CollisionParams(wall_tol=args.wall_tol),

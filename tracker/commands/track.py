@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from tracker.commands._common import existing_file
+from tracker.commands._common import add_max_speed, existing_file, max_speed
 
 HELP = "link 3D rods into tracks (fills /rods/particle)"
 DESCRIPTION = """\
@@ -22,9 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Register the options of ``rodtrack track``."""
     p.add_argument("exp", help="experiment file with /rods")
     p.add_argument("--memory", type=int, default=30, help="frames a track may be missing")
-    p.add_argument("--max-speed", type=float, default=1.5,
-                   help="cap of the link gates, m/s: a rod lies at most this x the time since its track's "
-                        "last row (plus 1 mm or so) from the track's prediction (default 1.5; 0: no cap)")
+    add_max_speed(p)
     p.add_argument("--min-length", type=int, default=None, help="shortest track kept, frames (default 3)")
     p.add_argument("--force", action="store_true", help="replace hand-corrected /rods")
     p.add_argument("--correct-pairings", action="store_true",
@@ -38,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from tracker.link import track_experiment
 
     exp = existing_file(args.exp, "experiment file")
-    summary = track_experiment(exp, memory=args.memory, max_speed=args.max_speed or None, min_length=args.min_length,
+    summary = track_experiment(exp, memory=args.memory, max_speed=max_speed(args), min_length=args.min_length,
                                force=args.force, correct_pairings=args.correct_pairings,
                                single_view=args.single_view)
     if not args.quiet:

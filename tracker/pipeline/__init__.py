@@ -42,6 +42,7 @@ from typing import Any
 
 from tracker import __version__, store
 from tracker.config import Experiment, Palette
+from tracker.link import STAGE_MAX_SPEED
 from tracker.pipeline.state import (
     PARTIAL,
     STATE,
@@ -168,7 +169,7 @@ class TrackOptions:
     """
 
     memory: int = 30
-    max_speed: float | None = 1.5        # tracker.link.STAGE_MAX_SPEED (not imported here: numba)
+    max_speed: float | None = STAGE_MAX_SPEED
     min_length: int | None = None
     correct_pairings: bool = False
     single_view: bool = False
