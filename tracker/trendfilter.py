@@ -55,6 +55,8 @@ __all__ = [
 SOLVERS = ("fast", "cvxpy")
 
 #: Relative duality gap of the fast solvers and the cvxpy reference (Clarabel's gap and feasibility).
+#: Relative duality gap at which a stalled interior-point solve is still accepted.
+_STALL_GAP = 1e-8
 _RELTOL = 1e-11
 _CLARABEL_TOL = 1e-10
 #: Cold start of the fast solver: the full-size interior point stops at this relative gap, and its rows with a
@@ -325,12 +327,22 @@ def _solve_fast(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int,
             info = kern.active_set_solve(y, m, lw, order, active, x, True, _RELTOL, 1e-7, 400)
         if info[1] == 0:
             return x, active
+    return _solve_interior(y, m, lw, order), None
+
+
+def _solve_interior(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int) -> np.ndarray:
+    """The full-size interior-point method to the final tolerance (the fast path's last resort)."""
+    from tracker import _tf_kernels as kern
+
     x = _fill_missing(y, m)
     info = kern.pdip_solve(y, m, lw, order, x, _RELTOL, 200)
-    if info[1] == 2:
+    # a stall (status 2) a little short of the tolerance is the optimum to rounding (seen on short pieces of
+    # real tracks whose fit is one straight line: relative gap 5e-11 against 1e-11)
+    if info[1] == 2 and not info[2] <= _STALL_GAP * max(1.0, abs(info[3])):
+        n, k = y.shape
         raise TrendFilterError(f"trend filter: the interior-point method failed (n = {n}, k = {k}, "
                                f"order = {order}); try solver='cvxpy'")
-    return x, None
+    return x
 
 
 def _fused_lasso(y: np.ndarray, m: np.ndarray, lw: np.ndarray) -> np.ndarray:

@@ -532,3 +532,23 @@ def test_cold_finish_by_newton_reaches_the_cvxpy_objective(seed):
     assert info[1] == 0 and info[2] == 0 and info[3] >= 1
     oc = tf.objective(y, tf._solve_cvxpy(y, m, lw, 2), lam=1.0, weights=lw)
     assert (tf.objective(y, x, lam=1.0, weights=lw) - oc) / oc < 1e-9
+
+
+def test_a_stall_just_short_of_the_tolerance_is_accepted():
+    """A short piece of a real track (14 frames, 4 missing, one weak knot weight) whose optimum is one straight
+    line: the interior-point method stalls at a relative gap of ~5e-11 against 1e-11. That is the optimum to
+    rounding (the cvxpy objective), not a failure."""
+    y = np.array([[-0.02, -0.07, 0.1], [1.47, -0.08, 0.1], [-0.79, -0.1, -0.72], [0.0, 0.0, 0.0],
+                  [1.0, -0.05, -0.06], [1.23, -0.1, 0.11], [0.0, 0.0, 0.0], [-5.21, 0.43, 0.35],
+                  [-1.52, 0.51, 0.43], [1.59, -0.11, 0.14], [1.65, -0.18, 0.08], [0.0, 0.0, 0.0],
+                  [0.0, 0.0, 0.0], [0.59, -0.26, -0.53]])
+    m = np.array([1, 1, 1, 0, 1, 1, 0, 1, 1, 1, 1, 0, 0, 1], dtype=np.float64)
+    lw = np.full(12, 60.0)
+    lw[6] = 11.42
+    x0 = tf._fill_missing(y, m)
+    info = kern.pdip_solve(y, m, lw, 2, x0, tf._RELTOL, 200)
+    assert info[1] == 2 and info[2] <= 1e-10 * abs(info[3])          # the stall this guards
+    x = tf._solve_interior(y, m, lw, 2)
+    xc = tf.trend_filter(y, lam=1.0, weights=lw, mask=m, order=2, solver="cvxpy")
+    obj = tf.objective(y, x, lam=1.0, weights=lw, mask=m, order=2)
+    assert obj <= tf.objective(y, xc, lam=1.0, weights=lw, mask=m, order=2) * (1 + 1e-6)
