@@ -35,7 +35,7 @@ from tracker.collisions import CollisionParams, TrackData, classify_events
 from tracker.config import Experiment
 from tracker.progress import progress
 from tracker.store import Table
-from tracker.trendfilter import SOLVERS, fit_trend
+from tracker.trendfilter import SOLVERS, fit_trend, noise_level
 
 __all__ = [
     "FitError",
@@ -49,6 +49,7 @@ __all__ = [
     "fit_rods",
     "fit_track",
     "moving_average",
+    "residual_noise_scale",
     "track_data",
     "tracks_of",
 ]
@@ -90,6 +91,18 @@ class FitParams:
         suffice: on the DEM tests 4, 6 and 12 give the same scores).
     solver : str
         "fast" or "cvxpy".
+    noise_scale : float or (3,) tuple of float
+        Factor on each track's centre noise level from its second differences (`noise_level`), per axis when
+        three. 1 suits white noise (the simulator's tests). Reconstructed rods carry errors that persist over
+        several frames (an end hidden for a while, a stereo pair that is off for a while) and heavy tails, so
+        the second differences understate the noise a kink test sees and the fit finds kinks in the noise:
+        `/fit`'s attrs give the residuals' long-run scale (`residual_noise_scale`, about 0.9 for white
+        noise); a larger factor trades small kinks for fewer false ones (docs/trajectories.md has the
+        measurements on a whole drop).
+    max_gap : int
+        Longest run of missing frames a fit bridges. A track with a longer gap (an occlusion the tracker
+        closed, or a link to another rod) is fitted piece by piece: no kink or event spans the gap, and
+        ``/fit`` has no rows inside it (the motion there is not measured). 0: every gap is bridged.
     """
 
     kink_cost: float = 6.0
@@ -103,6 +116,8 @@ class FitParams:
     event_axis_noise: float = 1.0
     max_iter: int = 5
     solver: str = "fast"
+    noise_scale: float | tuple[float, float, float] = 1.0
+    max_gap: int = 10
 
     def __post_init__(self) -> None:
         for name in ("kink_cost", "omega_kink_cost", "eps"):
@@ -120,6 +135,14 @@ class FitParams:
             raise FitError(f"fit: max_iter must be an integer >= 1, got {self.max_iter!r}")
         if not (isinstance(self.min_frames, int) and self.min_frames >= 3):
             raise FitError(f"fit: min_frames must be an integer >= 3, got {self.min_frames!r}")
+        ns = self.noise_scale
+        ok = isinstance(ns, int | float | tuple) and not isinstance(ns, bool) and (
+            not isinstance(ns, tuple) or (len(ns) == 3 and all(
+                isinstance(x, int | float) and not isinstance(x, bool) for x in ns)))
+        if not ok or not np.all(np.isfinite(np.asarray(ns, dtype=np.float64)) & (np.asarray(ns) > 0)):
+            raise FitError(f"fit: noise_scale must be a number > 0 or a tuple of three, got {ns!r}")
+        if not (isinstance(self.max_gap, int) and not isinstance(self.max_gap, bool) and self.max_gap >= 0):
+            raise FitError(f"fit: max_gap must be an integer >= 0, got {self.max_gap!r}")
 
 
 @dataclass(frozen=True)
@@ -278,6 +301,57 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     if len(frames) and np.any(np.diff(frames) == 0):
         f = int(frames[np.flatnonzero(np.diff(frames) == 0)[0]])
         raise FitError(f"fit: a track has two rows in frame {f}")
+    good = np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1)
+    pieces = _pieces(frames, good, prm.max_gap)
+    if len(pieces) > 1:
+        # a fragment between two long gaps with too few frames for a fit gives no velocity: left out
+        kept = [(a, b) for a, b in pieces if good[a:b].sum() >= prm.min_frames]
+        pieces = kept or [max(pieces, key=lambda r: int(good[r[0]:r[1]].sum()))]
+    if len(pieces) > 1:
+        return _joined([_fit_piece(frames[a:b], p1[a:b], p2[a:b], fps, prm) for a, b in pieces])
+    a, b = pieces[0]
+    return _fit_piece(frames[a:b], p1[a:b], p2[a:b], fps, prm)
+
+
+def _pieces(frames: np.ndarray, good: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
+    """Row ranges [a, b) of the pieces of a sorted track split at runs of more than `max_gap` missing frames
+    (rows without finite endpoints count as missing; the rows inside a gap belong to no piece).
+    """
+    rows = np.flatnonzero(good)
+    if max_gap <= 0 or len(rows) < 2:
+        return [(0, len(frames))]
+    cut = np.flatnonzero(np.diff(frames[rows]) - 1 > max_gap)
+    if not len(cut):
+        return [(0, len(frames))]
+    starts = np.r_[0, rows[cut + 1]]
+    ends = np.r_[rows[cut] + 1, len(frames)]
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def _joined(fits: list[TrackFit]) -> TrackFit:
+    """One TrackFit of the pieces of a track: every frame from the first piece's first to the last's last, NaN
+    (and unobserved) inside the gaps; the noise of the piece with the most observed frames that has one.
+    """
+    f0, f1 = int(fits[0].frames[0]), int(fits[-1].frames[-1])
+    n = f1 - f0 + 1
+    obs = np.zeros(n, bool)
+    arrays = {k: np.full((n, 3), np.nan) for k in ("center", "velocity", "axis", "omega", "axis_raw", "center_raw")}
+    for f in fits:
+        sl = slice(int(f.frames[0]) - f0, int(f.frames[-1]) - f0 + 1)
+        obs[sl] = f.observed
+        for k, a in arrays.items():
+            a[sl] = getattr(f, k)
+    noisy = [f for f in fits if np.all(np.isfinite(f.noise))]
+    noise = max(noisy, key=lambda f: int(f.observed.sum())).noise if noisy else np.full(3, np.nan)
+    cat = {k: np.concatenate([getattr(f, k) for f in fits]) for k in
+           ("kink_frames", "kink_dv", "kink_significance", "omega_frames", "omega_jumps")}
+    return TrackFit(np.arange(f0, f1 + 1), obs, arrays["center"], arrays["velocity"], arrays["axis"],
+                    arrays["omega"], cat["kink_frames"], cat["kink_dv"], cat["kink_significance"],
+                    cat["omega_frames"], cat["omega_jumps"], noise, arrays["axis_raw"], arrays["center_raw"])
+
+
+def _fit_piece(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, fps: float, prm: FitParams) -> TrackFit:
+    """`fit_track` on sorted rows without a gap longer than `max_gap`."""
     f0 = int(frames[0])
     n = int(frames[-1]) - f0 + 1
     all_frames = np.arange(f0, f0 + n)
@@ -307,9 +381,11 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
                         np.zeros(0), empty3, np.full(3, np.nan), u, c)
 
     # ---- centre: piecewise linear
-    cfit = fit_trend(np.where(obs[:, None], c, 0.0), kink_cost=prm.kink_cost, mask=obs, order=2,
-                     solver=prm.solver, eps=prm.eps, min_significance=prm.min_significance,
-                     max_iter=prm.max_iter)
+    y = np.where(obs[:, None], c, 0.0)
+    scale = np.asarray(prm.noise_scale, dtype=np.float64)
+    cfit = fit_trend(y, kink_cost=prm.kink_cost, mask=obs, order=2, solver=prm.solver, eps=prm.eps,
+                     min_significance=prm.min_significance, max_iter=prm.max_iter,
+                     noise=noise_level(y, mask=obs, order=2) * scale)
     center = cfit.values
     velocity = cfit.derivative * fps
     kink_frames = cfit.knots + f0
@@ -322,8 +398,6 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     omega = np.zeros((n, 3))
     om_frames, om_jumps = np.zeros(0), empty3
     if w_ok.sum() >= prm.min_frames:
-        from tracker.trendfilter import noise_level
-
         sig_w = noise_level(np.where(w_ok[:, None], w_raw, 0.0), mask=w_ok, order=1)
         w_ma = moving_average(w_raw, prm.window, mask=w_ok)
         w_fit_ok = np.all(np.isfinite(w_ma), axis=1)
@@ -454,6 +528,48 @@ def fit_batch(batch: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]], 
     return [(pid, rt, fit_track(fr, a, b, fps=fps, params=prm)) for pid, rt, fr, a, b in batch]
 
 
+def residual_noise_scale(results: Iterable[tuple[int, int, TrackFit]], scale=1.0) -> np.ndarray:
+    """The long-run scale of the centre residuals of fitted tracks, per axis, in units of each track's white
+    noise level (its `TrackFit.noise` divided by the `scale` it was fitted with).
+
+    Pooled over the tracks: s, the robust standard deviation (MAD) of the residuals y − x on observed frames,
+    and ρ, their lag-1 correlation from the MADs of the sums and differences of neighbouring residuals
+    (ρ = (s₊² − s₋²) / (s₊² + s₋²)); the scale is s √((1 + ρ) / (1 − ρ)), the standard deviation of the
+    mean of a long stretch of AR(1) noise relative to white noise of scale s.
+
+    Returns
+    -------
+    (3,) float ndarray
+        NaN with fewer than 50 residual pairs. White noise gives about 0.9 (the fit takes up a little of it);
+        detected and reconstructed rods 1.3–1.7 at scale 1 (docs/trajectories.md).
+    """
+    scale = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,))
+    res, pairs = [], []
+    for _, _, f in results:
+        sig = f.noise / scale
+        if f.center_raw is None or not np.all(np.isfinite(sig) & (sig > 0)):
+            continue
+        r = (f.center_raw - f.center) / sig
+        ok = np.all(np.isfinite(r), axis=1)
+        res.append(r[ok])
+        both = ok[1:] & ok[:-1]
+        pairs.append(np.stack([r[1:][both], r[:-1][both]]))
+    out = np.full(3, np.nan)
+    if not res:
+        return out
+    r = np.concatenate(res)
+    a, b = np.concatenate(pairs, axis=1)
+    if len(a) < 50:
+        return out
+
+    def mad(x):
+        return 1.4826 * np.median(np.abs(x - np.median(x, axis=0)), axis=0)
+
+    sp, sm = mad(a + b), mad(a - b)
+    rho = np.clip((sp**2 - sm**2) / np.maximum(sp**2 + sm**2, 1e-300), -0.9, 0.95)
+    return mad(r) * np.sqrt((1 + rho) / (1 - rho))
+
+
 def tracks_of(rods: Table) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
     """The tracks of a tracked ``/rods`` table: (particle, rodtype, frames, p1, p2) per track (rows with
     particle ≥ 0; the most frequent rod type), sorted by particle id.
@@ -562,7 +678,7 @@ def _concat_fit(results: Iterable[tuple[int, int, TrackFit]]) -> dict[str, np.nd
     results = list(results)
     if not results:
         return Table.empty("fit").columns
-    return {
+    cols = {
         "frame": np.concatenate([f.frames for _, _, f in results]).astype(np.int32),
         "particle": np.concatenate([np.full(len(f.frames), p) for p, _, f in results]).astype(np.int32),
         "center": np.concatenate([f.center for _, _, f in results]),
@@ -570,6 +686,9 @@ def _concat_fit(results: Iterable[tuple[int, int, TrackFit]]) -> dict[str, np.nd
         "axis": np.concatenate([f.axis for _, _, f in results]),
         "omega": np.concatenate([f.omega for _, _, f in results]),
     }
+    # no rows inside the gaps a track was split at (`FitParams.max_gap`)
+    keep = np.all(np.isfinite(cols["center"]), axis=1)
+    return cols if keep.all() else {k: v[keep] for k, v in cols.items()}
 
 
 def assemble(results: Iterable[tuple[int, int, TrackFit]], experiment: Experiment, *,
@@ -593,7 +712,9 @@ def assemble(results: Iterable[tuple[int, int, TrackFit]], experiment: Experimen
     results = list(results)
     coll = classify_events(_concat_events(results, prm), experiment, params=collision_params,
                            tracks=track_data(results))
-    return Table(_concat_fit(results)), coll
+    fit = Table(_concat_fit(results))
+    fit.attrs["residual_noise_scale"] = [float(x) for x in residual_noise_scale(results, prm.noise_scale)]
+    return fit, coll
 
 
 def _concat_events(results, prm: FitParams) -> Table:
@@ -623,7 +744,8 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     Returns
     -------
     dict
-        Summary: tracks, rows, collisions per kind.
+        Summary: tracks, rows, collisions per kind, the residual noise scale per axis
+        (`residual_noise_scale`).
 
     Raises
     ------
@@ -646,4 +768,5 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     store.write_tables(path, {"fit": fit, "collisions": coll}, force=force)
     kinds = np.asarray(coll["kind"])
     return {"tracks": int(len(np.unique(fit["particle"]))) if len(fit) else 0, "rows": len(fit),
-            "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0))}
+            "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0)),
+            "residual_noise_scale": list(fit.attrs["residual_noise_scale"])}

@@ -3,6 +3,7 @@ against direct computations, the file stage (schema, attrs, workers, hand correc
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -162,6 +163,89 @@ def test_short_tracks_get_a_line_and_no_events():
     assert len(f.kink_frames) == 0 and np.all(f.omega == 0)
 
 
+def test_a_gap_longer_than_max_gap_splits_the_fit():
+    """A wrong link across a 25-frame gap (after it the track follows a rod 7 mm away): bridged, the fit
+    invents two kinks and a fast segment through the gap; split (max_gap 10), each piece keeps its own
+    velocity, /fit has no rows in the gap and only the true kink is left. An 8-frame gap is still bridged
+    (test_fit_track_with_missing_frames_and_swapped_endpoints)."""
+    frames, p1, p2, vel, _ = rotating_rod(n=200, seed=4, kink=150.2)
+    keep = (frames < 60) | (frames >= 85)
+    off = np.where((frames >= 85)[:, None], np.array([0.006, -0.004, 0.002]), 0.0)
+    a, b = (p1 + off)[keep], (p2 + off)[keep]
+    bridged = fit_track(frames[keep], a, b, fps=FPS, params=FitParams(max_gap=30))
+    split = fit_track(frames[keep], a, b, fps=FPS)
+    assert len(bridged.kink_frames) == 3 and np.all(np.isfinite(bridged.center))
+    err = np.linalg.norm(bridged.velocity - vel, axis=1)
+    assert np.max(err[55:91]) > 0.02
+    assert len(split.kink_frames) == 1 and abs(split.kink_frames[0] - 150.2) < 0.5
+    np.testing.assert_array_equal(split.frames, frames)
+    assert np.all(np.isnan(split.center[60:85])) and not split.observed[60:85].any()
+    fin = np.isfinite(split.center[:, 0])
+    assert fin.sum() == 175 and np.max(np.linalg.norm(split.velocity - vel, axis=1)[fin]) < 0.01
+    rods = Table({"frame": frames[keep].astype(np.int32), "particle": np.zeros(keep.sum(), np.int32),
+                  "rodtype": np.ones(keep.sum(), np.int16), "p1": a, "p2": b})
+    fit, _ = fit_rods(rods, mixture())
+    np.testing.assert_array_equal(fit["frame"], frames[keep])            # no /fit rows inside the gap
+
+
+def test_a_fragment_between_two_long_gaps_is_left_out():
+    frames, p1, p2, _, _ = rotating_rod(n=120, seed=6)
+    keep = (frames < 40) | ((frames >= 60) & (frames < 64)) | (frames >= 80)
+    f = fit_track(frames[keep], p1[keep], p2[keep], fps=FPS)
+    fin = np.isfinite(f.center[:, 0])
+    np.testing.assert_array_equal(f.frames[fin], frames[(frames < 40) | (frames >= 80)])
+    assert np.all(np.isfinite(f.noise))
+
+
+def correlated_track(seed, rho, n=300, sigma=2e-4, kink=150.3):
+    """A rod along x with one velocity kink, its two ends sharing AR(1) position errors (lag-1 correlation
+    rho, standard deviation sigma per axis): errors that persist over frames, as a partly hidden end or a
+    stereo pair that is off for a while give."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / FPS
+    v0, v1 = np.array([0.05, -0.03, 0.02]), np.array([-0.05, 0.03, 0.06])
+    tk = kink / FPS
+    c = np.where((t > tk)[:, None], v0 * tk + v1 * (t - tk)[:, None], v0 * t[:, None])
+    e = np.zeros((n, 3))
+    e[0] = rng.normal(size=3) * sigma
+    w = rng.normal(size=(n, 3)) * sigma * math.sqrt(1 - rho**2)
+    for i in range(1, n):
+        e[i] = rho * e[i - 1] + w[i]
+    half = np.array([0.005, 0.0, 0.0])
+    return np.arange(n), c - half + e, c + half + e
+
+
+def test_residual_noise_scale_tells_white_from_correlated_noise():
+    """White noise: about 1 on every axis. AR(1) noise with ρ = 0.6: second differences see σ √(1 − 4ρ/3 +
+    ρ²/3) = 0.57 σ, a long stretch σ √((1 + ρ)/(1 − ρ)) = 2 σ, so the scale the residuals ask for is 3.5;
+    fitted at scale 1 the fit takes up much of it (about 1.6), at scale 3 the residuals show it."""
+    def scale(rho, sc):
+        res = [(s, 1, fit_track(*correlated_track(s, rho), fps=FPS, params=FitParams(noise_scale=sc)))
+               for s in range(8)]
+        return fit_mod.residual_noise_scale(res, sc)
+
+    white = scale(0.0, 1.0)
+    assert np.all((white > 0.9) & (white < 1.1)), white
+    assert np.all(scale(0.6, 1.0) > 1.4)
+    g3 = scale(0.6, 3.0)
+    assert np.all((g3 > 3.0) & (g3 < 4.0)), g3
+    assert np.all(np.isnan(fit_mod.residual_noise_scale([])))
+
+
+def test_noise_scale_removes_the_kinks_of_correlated_noise():
+    """AR(1) errors (ρ = 0.6) buy 26–32 kinks per 300-frame track at scale 1; at scale 3 (the residual scale
+    above) each track has its one true kink, as white noise has at scale 1 and 3."""
+    for rho, sc, lo, hi in ((0.6, 1.0, 20, 40), (0.6, 3.0, 1, 1), (0.0, 1.0, 1, 2), (0.0, 3.0, 1, 1)):
+        for s in range(8):
+            f = fit_track(*correlated_track(s, rho), fps=FPS, params=FitParams(noise_scale=sc))
+            assert lo <= len(f.kink_frames) <= hi, (rho, sc, s, len(f.kink_frames))
+            assert np.min(np.abs(f.kink_frames - 150.3)) < 1.5
+    # per axis: three numbers scale the three axes
+    f = fit_track(*correlated_track(0, 0.0), fps=FPS, params=FitParams(noise_scale=(1.0, 2.0, 3.0)))
+    g = fit_track(*correlated_track(0, 0.0), fps=FPS)
+    np.testing.assert_allclose(f.noise / g.noise, [1.0, 2.0, 3.0])
+
+
 def test_fit_track_rejects_repeated_frames_and_bad_shapes():
     frames, p1, p2, _, _ = rotating_rod(n=20)
     with pytest.raises(FitError, match="two rows in frame 3"):
@@ -173,7 +257,11 @@ def test_fit_track_rejects_repeated_frames_and_bad_shapes():
 @pytest.mark.parametrize(("kwargs", "match"), [({"kink_cost": 0.0}, "kink_cost"), ({"window": 4}, "window"),
                                                ({"solver": "scs"}, "solver"), ({"min_frames": 2}, "min_frames"),
                                                ({"eps": float("inf")}, "eps"),
-                                               ({"event_axis_noise": -1.0}, "event_axis_noise")])
+                                               ({"event_axis_noise": -1.0}, "event_axis_noise"),
+                                               ({"noise_scale": 0.0}, "noise_scale"),
+                                               ({"noise_scale": (1.0, 2.0)}, "noise_scale"),
+                                               ({"noise_scale": (1.0, 2.0, float("nan"))}, "noise_scale"),
+                                               ({"max_gap": -1}, "max_gap"), ({"max_gap": 2.5}, "max_gap")])
 def test_fit_params_are_validated(kwargs, match):
     with pytest.raises(FitError, match=match):
         FitParams(**kwargs)
@@ -218,6 +306,9 @@ def test_fit_file_writes_fit_and_collisions(exp_file):
         assert coll[col].dtype == dtype, col
     np.testing.assert_allclose(np.sort(coll["frame"]), np.sort([40.5 + 7 * i + 3 * i for i in range(4)]), atol=0.5)
     assert fit.attrs["stage"] == "fit" and fit.attrs["fit_kink_cost"] == FitParams().kink_cost
+    assert fit.attrs["fit_max_gap"] == 10 and np.all(np.asarray(fit.attrs["fit_noise_scale"]) == 1.0)
+    g = np.asarray(fit.attrs["residual_noise_scale"])
+    assert g.shape == (3,) and np.all((g > 0.7) & (g < 1.2)) and s["residual_noise_scale"] == list(g)
     assert coll.attrs["collision_wall_tol"] == 2.5e-3
 
 
@@ -280,6 +371,12 @@ def test_cli_fit_and_its_errors(exp_file, tmp_path, capsys):
     after = store.read_table(exp_file, "fit")
     np.testing.assert_array_equal(before["velocity"], after["velocity"])
     assert main(["fit", str(tmp_path / "missing.h5"), "-q"]) == 2
+    for bad in (["--noise-scale", "1,2"], ["--noise-scale", "x"], ["--noise-scale", "-1"], ["--max-gap", "-2"]):
+        with pytest.raises(SystemExit) if bad[1] in ("1,2", "x") else contextlib.nullcontext():
+            assert main(["fit", str(exp_file), "-q", *bad]) == 2
+    np.testing.assert_array_equal(before["velocity"], store.read_table(exp_file, "fit")["velocity"])
+    assert main(["fit", str(exp_file), "-q", "--noise-scale", "1,2,2", "--max-gap", "5"]) == 0
+    assert list(store.read_table(exp_file, "fit").attrs["fit_noise_scale"]) == [1.0, 2.0, 2.0]
     # hand-corrected /collisions are kept unless --force
     coll = store.read_table(exp_file, "collisions")
     coll.attrs["corrected"] = True

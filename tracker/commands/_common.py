@@ -39,6 +39,53 @@ def max_speed(args: argparse.Namespace) -> float | None:
     return args.max_speed or None
 
 
+def add_fit_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """The fit options of ``rodtrack fit`` and ``rodtrack process`` (read them with `fit_params` and
+    `collision_params`).
+    """
+    parser.add_argument("--solver", choices=("fast", "cvxpy"), default="fast",
+                        help="trend-filter solver: numba kernels or the cvxpy + Clarabel reference")
+    parser.add_argument("--kink-cost", type=float, default=None,
+                        help="cost of a centre kink in noise units (½ χ² it must explain); default 6")
+    parser.add_argument("--omega-kink-cost", type=float, default=None,
+                        help="cost of an angular-velocity jump in noise units; default 12")
+    parser.add_argument("--noise-scale", type=_noise_scale, default=None, metavar="F or FX,FY,FZ",
+                        help="factor on each track's noise level from second differences (default 1, for white "
+                             "noise; /fit's attrs give the residual scale, residual_noise_scale, to set it from)")
+    parser.add_argument("--max-gap", type=int, default=None,
+                        help="longest run of missing frames a track's fit bridges; a longer gap splits it "
+                             "(default 10; 0: bridge every gap)")
+    parser.add_argument("--wall-tol", type=float, default=None,
+                        help="largest end-cap gap to a wall for a wall collision, m; default 0.0025")
+
+
+def _noise_scale(text: str) -> float | tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) not in (1, 3):
+        raise argparse.ArgumentTypeError(f"expected a number or three separated by commas, got {text!r}")
+    try:
+        vals = tuple(float(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers, got {text!r}") from None
+    return vals[0] if len(vals) == 1 else vals
+
+
+def fit_params(args: argparse.Namespace):
+    """The FitParams of the parsed fit options (the defaults where not given)."""
+    from tracker.fit import FitParams
+
+    changes = {k: getattr(args, k) for k in ("kink_cost", "omega_kink_cost", "noise_scale", "max_gap")
+               if getattr(args, k) is not None}
+    return FitParams(solver=args.solver, **changes)
+
+
+def collision_params(args: argparse.Namespace):
+    """The CollisionParams of the parsed fit options."""
+    from tracker.collisions import CollisionParams
+
+    return CollisionParams() if args.wall_tol is None else CollisionParams(wall_tol=args.wall_tol)
+
+
 def frame_range(text: str | None) -> tuple[int, int | None] | None:
     """Parse ``A:B`` (B exclusive, either side may be empty) into (A, B or None)."""
     if text is None:

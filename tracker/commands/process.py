@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from tracker.commands._common import add_max_speed, existing_file, frame_range, max_speed
+from tracker.commands._common import (
+    add_fit_options,
+    add_max_speed,
+    collision_params,
+    existing_file,
+    fit_params,
+    frame_range,
+    max_speed,
+)
 
 HELP = "all stages: two cameras' frames to trajectories, collisions and report"
 DESCRIPTION = """\
@@ -73,14 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--single-view", action="store_true",
                    help="also link single-view rods along their camera rays (off: false one-view rods steal tracks)")
     g = p.add_argument_group("fit (rodtrack fit)")
-    g.add_argument("--solver", choices=("fast", "cvxpy"), default="fast",
-                   help="trend-filter solver: numba kernels or the cvxpy + Clarabel reference")
-    g.add_argument("--kink-cost", type=float, default=None,
-                   help="cost of a centre kink in noise units (½ χ² it must explain); default 6")
-    g.add_argument("--omega-kink-cost", type=float, default=None,
-                   help="cost of an angular-velocity jump in noise units; default 12")
-    g.add_argument("--wall-tol", type=float, default=None,
-                   help="largest end-cap gap to a wall for a wall collision, m; default 0.0025")
+    add_fit_options(g)
     g = p.add_argument_group("analyze (rodtrack analyze)")
     g.add_argument("--t-min", type=float, default=0.2, metavar="S",
                    help="fit Haff's law and the collision counts for t > S (s after the start of cooling)")
@@ -95,14 +96,6 @@ def _image_size(text: str | None) -> tuple[int, int] | None:
     from tracker.commands.reconstruct import _size
 
     return _size(text)
-
-
-def _fit_params(args: argparse.Namespace):
-    """FitParams of --solver, --kink-cost, --omega-kink-cost (the defaults of rodtrack fit where not given)."""
-    from tracker.fit import FitParams
-
-    changes = {k: getattr(args, k) for k in ("kink_cost", "omega_kink_cost") if getattr(args, k) is not None}
-    return FitParams(solver=args.solver, **changes)
 
 
 def _experiment(path: str | None):
@@ -120,7 +113,6 @@ def _experiment(path: str | None):
 
 def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments of `tracker.pipeline.process` from parsed ``rodtrack process`` options."""
-    from tracker.collisions import CollisionParams
     from tracker.config import load_palette
     from tracker.pipeline import AnalyzeOptions, DetectOptions, ReconstructOptions, TrackOptions
 
@@ -142,8 +134,8 @@ def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
                                           no_match_cost=args.no_match_cost, image_size=_image_size(args.image_size)),
         "track": TrackOptions(memory=args.memory, max_speed=max_speed(args), min_length=args.min_length,
                               correct_pairings=args.correct_pairings, single_view=args.single_view),
-        "fit": _fit_params(args),
-        "collisions": CollisionParams() if args.wall_tol is None else CollisionParams(wall_tol=args.wall_tol),
+        "fit": fit_params(args),
+        "collisions": collision_params(args),
         "analyze": AnalyzeOptions(t_min=args.t_min, t_max=args.t_max, bootstrap=args.bootstrap, seed=args.seed,
                                   bin_width=args.bin_width),
         "start": args.start,
