@@ -4,7 +4,9 @@
 Per track (rows of ``/rods`` with one particle id ≥ 0):
 
 1. centre c = (p1 + p2)/2 and axis u = (p2 − p1)/|p2 − p1| on every frame from the track's first to its
-   last (frames without a finite rod are missing; the axis sign is kept continuous, u·u_prev > 0);
+   last (frames without a finite rod are missing; the axis sign is kept continuous, u·u_prev > 0); a run of
+   more than `FitParams.max_gap` missing frames splits the track into pieces fitted on their own, with no
+   ``/fit`` rows inside the gap;
 2. centre: `tracker.trendfilter.fit_trend` of order 2 → continuous piecewise-linear centre, velocity
    (slope · fps), kinks with sub-frame times and velocity changes;
 3. angular velocity ω⊥ = u × du/dt from central differences of the axis (spin about the long axis is not
@@ -536,6 +538,12 @@ def residual_noise_scale(results: Iterable[tuple[int, int, TrackFit]], scale=1.0
     and ρ, their lag-1 correlation from the MADs of the sums and differences of neighbouring residuals
     (ρ = (s₊² − s₋²) / (s₊² + s₋²)); the scale is s √((1 + ρ) / (1 − ρ)), the standard deviation of the
     mean of a long stretch of AR(1) noise relative to white noise of scale s.
+
+    Parameters
+    ----------
+    results : iterable of (particle, rodtype, TrackFit)
+    scale : float or (3,) float
+        The `FitParams.noise_scale` the tracks were fitted with.
 
     Returns
     -------
