@@ -1066,14 +1066,36 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
     bands = np.empty(nslot)
     for k in range(nslot):
         bands[k] = max(width_of_label[slot_label[k]], 2.0)
+    # the points not used up yet, in their order: every pass of a search reads only these (a used point
+    # is never a candidate, never in a band's pixels and never used up again), so each search after the
+    # first runs over fewer points with the same sums in the same order
+    x = x.copy()
+    y = y.copy()
+    cls = cls.copy()
     avail = np.ones(n, np.bool_)
     own = np.zeros(n, np.bool_)
     t = np.empty(n)
     r = np.empty(n)
     nseg = 0
-    for _ in range(2 * max_seg + 2):
+    for it in range(2 * max_seg + 2):
         if nseg >= max_seg:
             break
+        if it > 0:
+            k = 0
+            for i in range(n):
+                if avail[i]:
+                    x[k] = x[i]
+                    y[k] = y[i]
+                    cls[k] = cls[i]
+                    k += 1
+            n = k
+            x = x[:n]
+            y = y[:n]
+            cls = cls[:n]
+            avail = np.ones(n, np.bool_)
+            own = own[:n]
+            t = t[:n]
+            r = r[:n]
         cand = np.zeros(n, np.bool_)
         m = 0
         for i in range(n):
