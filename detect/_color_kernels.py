@@ -16,8 +16,11 @@ TOUT_PX = 5.0
 # weight of a Hough band's points in its 2 px flanks against the band (so that a band does not straddle two
 # parallel rods); _color_reference.hough_scores uses the same
 FLANK_PENALTY = 1.0
-#: Profiles across a rod whose integrated rod share gives its width (their median); was 9.
-WIDTH_PROFILES = 17
+#: Profiles across a rod whose integrated rod share gives its width (their median); 17 until the fifth speed
+#: round (the same thin/thick figures with 9), 9 before that.
+WIDTH_PROFILES = 9
+#: Spacing of the samples along a width profile, px (0.5 until the fifth speed round: the same widths).
+WIDTH_STEP = 1.0
 #: Least chromaticity difference (channel shares) between a rod colour and the wall for the chromaticity
 #: share of `_coverage`; below it the share on the line between the two colours is used.
 CHROMA_MIN = 0.02
@@ -1745,8 +1748,8 @@ def profile_widths(image, labels, rods, lab, out):
         # edges and its edge pixels read as another class); one whose two outer ends are not background is
         # measured on its free side alone (a rod lying along another object), one with neither is skipped
         half = 0.75 * w + 5.0
-        # samples every 0.5 px, the middle one on the axis (a one-sided profile doubles the half from it)
-        mid = int(2 * half)
+        # samples every WIDTH_STEP px, the middle one on the axis (a one-sided profile doubles the half from it)
+        mid = int(half / WIDTH_STEP)
         ns = 2 * mid + 1
         nv = 0
         for p in range(WIDTH_PROFILES):
@@ -1793,12 +1796,12 @@ def profile_widths(image, labels, rods, lab, out):
             for j in range(ns):
                 if (j < mid and not free_lo) or (j > mid and not free_hi):
                     continue
-                s = 0.5 * (j - mid)
+                s = WIDTH_STEP * (j - mid)
                 if not _sample(image, px + s * nx, py + s * ny, c):
                     inside = False
                     break
                 f = _coverage(c, bg, d, dd, e, bgn, dn)
-                area += f * (0.25 if j == mid and not (free_lo and free_hi) else 0.5)
+                area += f * (0.5 * WIDTH_STEP if j == mid and not (free_lo and free_hi) else WIDTH_STEP)
             if not inside:
                 continue
             if not (free_lo and free_hi):

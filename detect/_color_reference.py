@@ -14,8 +14,9 @@ from scipy import ndimage
 
 #: How far past a rod's silhouette end (beyond half its width, px) an end is checked to be free.
 TOUT_PX = 5.0
-#: `_color_kernels.WIDTH_PROFILES`, `_color_kernels.CHROMA_MIN`.
-WIDTH_PROFILES = 17
+#: `_color_kernels.WIDTH_PROFILES`, `_color_kernels.WIDTH_STEP`, `_color_kernels.CHROMA_MIN`.
+WIDTH_PROFILES = 9
+WIDTH_STEP = 1.0
 CHROMA_MIN = 0.02
 
 def _seqsum(a: np.ndarray) -> float:
@@ -670,8 +671,8 @@ def profile_widths(image, labels, rods, lab) -> np.ndarray:
         if rodc is None:
             continue
         half = 0.75 * w + 5.0
-        # samples every 0.5 px, the middle one on the axis (a one-sided profile doubles the half from it)
-        mid = int(2 * half)
+        # samples every WIDTH_STEP px, the middle one on the axis (a one-sided profile doubles the half from it)
+        mid = int(half / WIDTH_STEP)
         ns = 2 * mid + 1
         wid = []
         for p in range(WIDTH_PROFILES):
@@ -706,12 +707,12 @@ def profile_widths(image, labels, rods, lab) -> np.ndarray:
             for j in range(ns):
                 if (j < mid and not free[-1.0]) or (j > mid and not free[1.0]):
                     continue
-                s = 0.5 * (j - mid)
+                s = WIDTH_STEP * (j - mid)
                 c = _sample(image, px + s * nx, py + s * ny)
                 if c is None:
                     inside = False
                     break
-                fs.append(_coverage(c, bg, rodc, d, dd) * (0.25 if j == mid and not both else 0.5))
+                fs.append(_coverage(c, bg, rodc, d, dd) * (0.5 * WIDTH_STEP if j == mid and not both else WIDTH_STEP))
             if not inside:
                 continue
             area = _seqsum(np.array(fs)) * (1.0 if both else 2.0)
