@@ -682,6 +682,9 @@ def _scan(dx, dy, slot, bands, angles, rmax, hist, cum):
 
 #: Every COARSE_ANCHOR-th coarse angle is scanned first; the others are bounded from them (`_scan_coarse`).
 COARSE_ANCHOR = 3
+#: The fine pass of `_best_line` scans FINE_STEPS angles 0.5° apart on either side of the coarse one (the
+#: coarse angles are 5° apart: a rod lies within 2.5° of one); 10 (± 5°) until the fifth speed round.
+FINE_STEPS = 7
 
 
 @njit(cache=True, nogil=True)
@@ -779,8 +782,8 @@ def _scan_one(dx, dy, base, a, rmax, flat, hist, bands, total, cum, off, thr, we
 
 @njit(cache=True, nogil=True)
 def _best_line(x, y, cls, sel, cidx, bands):
-    """Hough search, coarse (5°, on at most ~800 points) then fine (0.5°), over the selected points of each
-    class: the line and
+    """Hough search, coarse (5°, on at most ~800 points) then fine (0.5°, ± 3.5°, `FINE_STEPS`), over the
+    selected points of each class: the line and
     class whose band (width ``bands[class slot]`` px) holds the most points of that class, less its
     points in the 2 px flanks on either side (so that a band does not straddle two parallel rods).
 
@@ -817,17 +820,17 @@ def _best_line(x, y, cls, sel, cidx, bands):
     s, a, r, c = _scan_coarse(dx, dy, sl, bands, coarse, rmax, hist, cum)
     if c < 0:
         return s, 0.0, 0.0, c
-    # the fine pass only sees points that a line within 5° of the coarse one can hold in its band
+    # the fine pass only sees points that a line within 3.5° of the coarse one can hold in its band
     nx = -math.sin(a)
     ny = math.cos(a)
-    reach = bands.max() / 2.0 + math.sin(math.pi / 36) * rmax + 1.5
+    reach = bands.max() / 2.0 + math.sin(FINE_STEPS * math.pi / 360) * rmax + 1.5
     near = np.empty(idx.shape[0], np.int64)
     k = 0
     for i in idx:
         if abs((x[i] - x0) * nx + (y[i] - y0) * ny - r) <= reach:
             near[k] = i
             k += 1
-    fine = a + (np.arange(21) - 10) * (math.pi / 360)
+    fine = a + (np.arange(2 * FINE_STEPS + 1) - FINE_STEPS) * (math.pi / 360)
     dx = np.empty(k)
     dy = np.empty(k)
     sl = np.empty(k, np.int64)

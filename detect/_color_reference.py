@@ -17,6 +17,8 @@ TOUT_PX = 5.0
 #: `_color_kernels.WIDTH_PROFILES`, `_color_kernels.WIDTH_STEP`, `_color_kernels.CHROMA_MIN`.
 WIDTH_PROFILES = 9
 WIDTH_STEP = 1.0
+#: `_color_kernels.FINE_STEPS`.
+FINE_STEPS = 7
 CHROMA_MIN = 0.02
 
 def _seqsum(a: np.ndarray) -> float:
@@ -293,9 +295,9 @@ def _best_line(x, y, cls, sel, cidx, bands):
     if c < 0:
         return s, 0.0, 0.0, c
     nx, ny = -math.sin(a), math.cos(a)
-    reach = bands.max() / 2.0 + math.sin(math.pi / 36) * rmax + 1.5
+    reach = bands.max() / 2.0 + math.sin(FINE_STEPS * math.pi / 360) * rmax + 1.5
     near = idx[np.abs((x[idx] - x0) * nx + (y[idx] - y0) * ny - r) <= reach]
-    fine = a + (np.arange(21) - 10) * (math.pi / 360)
+    fine = a + (np.arange(2 * FINE_STEPS + 1) - FINE_STEPS) * (math.pi / 360)
     s, a, r, c = _scan(x, y, cls, near, cidx, bands, fine, x0, y0, rmax, nbins)
     nx, ny = -math.sin(a), math.cos(a)
     return s, a, r + x0 * nx + y0 * ny, c
