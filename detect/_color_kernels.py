@@ -685,6 +685,9 @@ COARSE_ANCHOR = 3
 #: The fine pass of `_best_line` scans FINE_STEPS angles 0.5° apart on either side of the coarse one (the
 #: coarse angles are 5° apart: a rod lies within 2.5° of one); 10 (± 5°) until the fifth speed round.
 FINE_STEPS = 7
+#: The coarse pass of `_best_line` sees every k-th point, k the least that leaves at most COARSE_POINTS
+#: (150-300 points of a larger set); at most 1599 (k = n // 800) until the fifth speed round.
+COARSE_POINTS = 300
 
 
 @njit(cache=True, nogil=True)
@@ -782,8 +785,8 @@ def _scan_one(dx, dy, base, a, rmax, flat, hist, bands, total, cum, off, thr, we
 
 @njit(cache=True, nogil=True)
 def _best_line(x, y, cls, sel, cidx, bands):
-    """Hough search, coarse (5°, on at most ~800 points) then fine (0.5°, ± 3.5°, `FINE_STEPS`), over the
-    selected points of each class: the line and
+    """Hough search, coarse (5°, on every k-th point, at most `COARSE_POINTS`) then fine (0.5°, ± 3.5°,
+    `FINE_STEPS`, on all the points near the coarse line), over the selected points of each class: the line and
     class whose band (width ``bands[class slot]`` px) holds the most points of that class, less its
     points in the 2 px flanks on either side (so that a band does not straddle two parallel rods).
 
@@ -807,7 +810,7 @@ def _best_line(x, y, cls, sel, cidx, bands):
     cum = np.zeros(hist.shape[1] + 1, np.int64)
     # the coarse pass on a subsample of the points when there are many
     idx = np.nonzero(sel)[0]
-    step = max(1, idx.shape[0] // 800)
+    step = max(1, (idx.shape[0] + COARSE_POINTS - 1) // COARSE_POINTS)
     coarse = np.arange(36) * (math.pi / 36)
     sub = idx[::step]
     dx = np.empty(sub.shape[0])

@@ -17,8 +17,9 @@ TOUT_PX = 5.0
 #: `_color_kernels.WIDTH_PROFILES`, `_color_kernels.WIDTH_STEP`, `_color_kernels.CHROMA_MIN`.
 WIDTH_PROFILES = 9
 WIDTH_STEP = 1.0
-#: `_color_kernels.FINE_STEPS`.
+#: `_color_kernels.FINE_STEPS`, `_color_kernels.COARSE_POINTS`.
 FINE_STEPS = 7
+COARSE_POINTS = 300
 CHROMA_MIN = 0.02
 
 def _seqsum(a: np.ndarray) -> float:
@@ -289,7 +290,7 @@ def _best_line(x, y, cls, sel, cidx, bands):
     rmax = math.hypot(x[idx].max() - x[idx].min(), y[idx].max() - y[idx].min()) / 2.0 + 2.0
     nb = int(math.ceil(bands.max()))
     nbins = int(2 * rmax) + 1 + 2 * nb + 10
-    step = max(1, len(idx) // 800)
+    step = max(1, (len(idx) + COARSE_POINTS - 1) // COARSE_POINTS)
     coarse = np.arange(36) * (math.pi / 36)
     s, a, r, c = _scan(x, y, cls, idx[::step], cidx, bands, coarse, x0, y0, rmax, nbins)
     if c < 0:
