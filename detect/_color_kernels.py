@@ -1827,13 +1827,43 @@ def profile_widths(image, labels, rods, lab, out):
 
 @njit(cache=True, nogil=True)
 def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_gap, cover):
+    """Join collinear pieces of one class across a gap (see `_join_pieces`); a gap's pixels are covered
+    where `labels` is not 0 (foreground).
+    """
+    return _join_pieces(p1, p2, lab, npix, wrms, labels, np.zeros((1, 1, 3), np.uint8), -1.0, widths, max_len,
+                        cos_max, max_gap, cover)
+
+
+@njit(cache=True, nogil=True)
+def join_pieces_bright(p1, p2, lab, npix, wrms, image, labels, bright_min, widths, max_len, cos_max, max_gap,
+                       cover):
+    """`join_pieces` where a gap's pixels are covered where they are background brighter than `bright_min`
+    (the sum of B, G and R; white objects and glare): the pixels that `bright_background` marks, read only
+    where a gap is tested instead of a mask of the whole frame.
+    """
+    return _join_pieces(p1, p2, lab, npix, wrms, labels, image, float(bright_min), widths, max_len, cos_max,
+                        max_gap, cover)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _covered(labels, image, bright_min, yi, xi):
+    """Whether a gap pixel counts as cover: foreground (bright_min < 0), else bright background."""
+    if bright_min < 0.0:
+        return labels[yi, xi] != 0
+    return labels[yi, xi] == 0 and \
+        np.int32(image[yi, xi, 0]) + np.int32(image[yi, xi, 1]) + np.int32(image[yi, xi, 2]) > bright_min
+
+
+@njit(cache=True, nogil=True)
+def _join_pieces(p1, p2, lab, npix, wrms, labels, image, bright_min, widths, max_len, cos_max, max_gap, cover):
     """Join collinear pieces of one class across a gap (an occluding rod, a shadow, glare).
 
     p1, p2 : (M, 2) float64 ends (px); lab : (M,) int64 classes; npix, wrms : (M,) float64 pixel counts and
     rms widths; labels : (H, W) uint8 pixel classes; widths : (256,) expected width per class (px);
     max_len : longest rod (px, 0 = no limit); cos_max : cosine of the largest angle between long pieces;
     max_gap : longest gap bridged (px); cover : the share (0-1) of the line across a gap over 2 px that must be
-    on foreground (0: none; real frames have shadows, glare and faded stretches there).
+    on foreground (0: none; real frames have shadows, glare and faded stretches there); image (H, W, 3) uint8
+    and bright_min: with bright_min >= 0 the cover is background brighter than that instead (`_covered`).
 
     For each pair of one class the joint line is the principal axis of the four ends (each piece weighted
     by its length), pointing from the first piece to the second; each piece longer than 2.5 w must be
@@ -1991,7 +2021,7 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
                         xi = min(max(int(math.floor(st[q, 0] + tt * vv[q, 0] + 0.5)), 0), w - 1)
                         yi = min(max(int(math.floor(st[q, 1] + tt * vv[q, 1] + 0.5)), 0), h - 1)
                         cnt += 1
-                        if labels[yi, xi] != 0:
+                        if _covered(labels, image, bright_min, yi, xi):
                             fg += 1
                         tt += 1.0
                     if fg < cover * cnt:

@@ -398,11 +398,11 @@ class ColorDetector:
         p1, p2, lab, npix, wrms = _k.join_pieces(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab, npix, wrms,
                                                  labels, widths, float(max_len or 0.0), JOIN_COS, max_gap, JOIN_COVER)
         if GLARE_GAP > 0 and len(p1) > 1:
-            bright = np.empty(labels.shape, np.uint8)
-            _k.bright_background(image, labels, GLARE * float(np.sum(wall)), bright)
-            p1, p2, lab, npix, wrms = _k.join_pieces(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab, npix,
-                                                     wrms, bright, widths, float(max_len or 0.0), JOIN_COS,
-                                                     GLARE_GAP * max_gap, GLARE_COVER)
+            # the cover is `_color_kernels.bright_background`'s, read at the gaps' pixels only
+            p1, p2, lab, npix, wrms = _k.join_pieces_bright(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab,
+                                                            npix, wrms, image, labels, GLARE * float(np.sum(wall)),
+                                                            widths, float(max_len or 0.0), JOIN_COS,
+                                                            GLARE_GAP * max_gap, GLARE_COVER)
         w_exp = widths[lab]
         width0 = np.where(wrms > 0.5, np.minimum(wrms, 1.5 * w_exp), w_exp)
         rods = np.column_stack([p1, p2, width0]).astype(np.float64)

@@ -305,6 +305,37 @@ def test_join_pieces_matches_reference_and_joins_across_an_occluder():
         np.testing.assert_allclose(g, r, atol=1e-9)
 
 
+def test_join_pieces_bright_is_join_pieces_on_the_bright_background_mask():
+    """`join_pieces_bright` (the cover read at the gaps' pixels) joins exactly as `join_pieces` on the frame's
+    `bright_background` mask: a rod cut by a white disc (background 250 per channel) is one for a threshold
+    below the disc's brightness, two pieces above it, and the noisy wall around changes nothing."""
+    rng = np.random.default_rng(3)
+    image = rng.integers(140, 160, (100, 200, 3)).astype(np.uint8)
+    labels = np.zeros((100, 200), np.uint8)
+    cv2.line(labels, (10, 50), (70, 51), 1, 7)
+    cv2.line(labels, (100, 52), (180, 54), 1, 7)
+    cv2.line(labels, (20, 85), (60, 85), 2, 7)
+    cv2.circle(image, (85, 51), 16, (250, 250, 250), -1)
+    p1 = np.array([[10.0, 50.0], [100.0, 52.0], [20.0, 85.0], [150.0, 15.0]])
+    p2 = np.array([[70.0, 51.0], [180.0, 54.0], [60.0, 85.0], [190.0, 17.0]])
+    lab = np.array([1, 1, 2, 1])
+    npix = np.array([420.0, 560.0, 280.0, 280.0])
+    wrms = np.full(4, 7.0)
+    widths = np.zeros(256)
+    widths[[1, 2]] = 7.0
+    rest = (widths, 0.0, math.cos(math.radians(8.0)), 40.0, 0.5)
+    mask = np.empty(labels.shape, np.uint8)
+    counts = []
+    for bright_min in (500.0, 700.0, 760.0):
+        K.bright_background(image, labels, bright_min, mask)
+        want = K.join_pieces(p1, p2, lab, npix, wrms, mask, *rest)
+        got = K.join_pieces_bright(p1, p2, lab, npix, wrms, image, labels, bright_min, *rest)
+        for g, r in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, r)
+        counts.append(len(got[0]))
+    assert counts == [3, 3, 4]
+
+
 def test_join_pieces_respects_max_length():
     labels = np.ones((60, 200), np.uint8)
     p1 = np.array([[10.0, 30.0], [100.0, 30.0]])
