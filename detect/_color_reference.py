@@ -727,6 +727,24 @@ def profile_widths(image, labels, rods, lab) -> np.ndarray:
     return out
 
 
+
+def cut_long(p1, p2, lab, npix, wrms, max_length):
+    """`detect.color._cut_long` as it was, piece by piece (np.linspace per long piece)."""
+    length = np.linalg.norm(p2 - p1, axis=1)
+    max_length = np.broadcast_to(np.asarray(max_length, dtype=np.float64), length.shape)
+    long_ = length > 1.12 * max_length
+    if not np.any(long_):
+        return p1, p2, lab, npix, wrms
+    parts = [(p1[~long_], p2[~long_], lab[~long_], npix[~long_], wrms[~long_])]
+    for i in np.nonzero(long_)[0]:
+        k = int(math.ceil(length[i] / (1.12 * max_length[i])))
+        ts = np.linspace(0.0, 1.0, k + 1)
+        a = p1[i] + ts[:-1, None] * (p2[i] - p1[i])
+        b = p1[i] + ts[1:, None] * (p2[i] - p1[i])
+        parts.append((a, b, np.full(k, lab[i]), np.full(k, npix[i] / k), np.full(k, wrms[i])))
+    return tuple(np.concatenate([p[j] for p in parts]) for j in range(5))
+
+
 # --------------------------------------------------------------------------------------------------------
 # joining
 # --------------------------------------------------------------------------------------------------------

@@ -726,14 +726,22 @@ def _cut_long(p1, p2, lab, npix, wrms, max_length):
     long_ = length > 1.12 * max_length
     if not np.any(long_):
         return p1, p2, lab, npix, wrms
-    parts = [(p1[~long_], p2[~long_], lab[~long_], npix[~long_], wrms[~long_])]
-    for i in np.nonzero(long_)[0]:
-        k = int(math.ceil(length[i] / (1.12 * max_length[i])))
-        ts = np.linspace(0.0, 1.0, k + 1)
-        a = p1[i] + ts[:-1, None] * (p2[i] - p1[i])
-        b = p1[i] + ts[1:, None] * (p2[i] - p1[i])
-        parts.append((a, b, np.full(k, lab[i]), np.full(k, npix[i] / k), np.full(k, wrms[i])))
-    return tuple(np.concatenate([p[j] for p in parts]) for j in range(5))
+    # all long pieces at once, piece by piece in order: part j of k runs from t = j / k to (j + 1) / k along
+    # the piece (np.linspace(0, 1, k + 1)'s values: j · (1 / k), the last one 1)
+    idx = np.nonzero(long_)[0]
+    k = np.ceil(length[idx] / (1.12 * max_length[idx])).astype(np.int64)
+    rep = np.repeat(idx, k)
+    kr = np.repeat(k, k)
+    j = np.arange(len(rep)) - np.repeat(np.cumsum(k) - k, k)
+    step = 1.0 / kr
+    ta = j * step
+    tb = np.where(j + 1 == kr, 1.0, (j + 1) * step)
+    d = p2[rep] - p1[rep]
+    a = p1[rep] + ta[:, None] * d
+    b = p1[rep] + tb[:, None] * d
+    keep = ~long_
+    return (np.concatenate([p1[keep], a]), np.concatenate([p2[keep], b]), np.concatenate([lab[keep], lab[rep]]),
+            np.concatenate([npix[keep], npix[rep] / kr]), np.concatenate([wrms[keep], wrms[rep]]))
 
 
 @functools.lru_cache(maxsize=8)

@@ -336,6 +336,26 @@ def test_join_pieces_bright_is_join_pieces_on_the_bright_background_mask():
     assert counts == [3, 3, 4]
 
 
+@pytest.mark.parametrize("per_piece", [False, True])
+def test_cut_long_is_the_former_loop(per_piece):
+    """`detect.color._cut_long` (all long pieces at once) gives exactly the parts of the former loop over
+    the pieces (`_color_reference.cut_long`): 200 random pieces, one limit or one per piece."""
+    from detect.color import _cut_long
+
+    rng = np.random.default_rng(11)
+    p1 = rng.uniform(0, 1000, (200, 2))
+    p2 = p1 + rng.uniform(-300, 300, (200, 2))
+    lab = rng.integers(1, 6, 200)
+    npix = rng.uniform(50, 3000, 200)
+    wrms = rng.uniform(5, 14, 200)
+    limit = rng.uniform(40, 120, 200) if per_piece else 80.0
+    got = _cut_long(p1, p2, lab, npix, wrms, limit)
+    want = R.cut_long(p1, p2, lab, npix, wrms, limit)
+    assert len(got[0]) > 300  # many pieces cut, into up to ten parts
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+
+
 def test_join_pieces_respects_max_length():
     labels = np.ones((60, 200), np.uint8)
     p1 = np.array([[10.0, 30.0], [100.0, 30.0]])
