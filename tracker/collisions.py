@@ -315,7 +315,7 @@ class TrackData:
     frames : (n,) int ndarray
         Every frame from the track's first to its last.
     center : (n, 3) float ndarray
-        Fitted centre, m.
+        Fitted centre, m (NaN inside the gaps a track's fit was split at).
     axis : (n, 3) float ndarray
         Unit axis per frame.
     observed : (n, 3) float ndarray
@@ -323,7 +323,8 @@ class TrackData:
     noise : (3,) float ndarray
         Centre noise per axis, m.
     knots : (K,) float ndarray
-        Kink times of the fitted centre, frames.
+        Kink times of the fitted centre, and the middles of the gaps its fit was split at, frames (the kink
+        tests' windows end at them).
     rodtype : int
         1-based rod type.
     """

@@ -104,7 +104,9 @@ class FitParams:
     max_gap : int
         Longest run of missing frames a fit bridges. A track with a longer gap (an occlusion the tracker
         closed, or a link to another rod) is fitted piece by piece: no kink or event spans the gap, and
-        ``/fit`` has no rows inside it (the motion there is not measured). 0: every gap is bridged.
+        ``/fit`` has no rows inside it (the motion there is not measured); a piece with fewer than
+        `min_frames` measured rods is left out. 0: every gap is bridged. Frames before a track's first
+        measured rod and after its last are never fitted.
     """
 
     kink_cost: float = 6.0
@@ -154,10 +156,11 @@ class TrackFit:
     Attributes
     ----------
     frames : (n,) int ndarray
-        Every frame from the first to the last of the track.
+        Every frame from the first to the last measured rod of the track.
     observed : (n,) bool ndarray
     center, velocity, axis, omega : (n, 3) float ndarray
-        m, m/s, unit vector, rad/s (world frame).
+        m, m/s, unit vector, rad/s (world frame); NaN inside the gaps the fit was split at
+        (`FitParams.max_gap`).
     kink_frames : (K,) float ndarray
         Sub-frame times of the centre kinks (camera frames).
     kink_dv : (K, 3) float ndarray
@@ -303,10 +306,15 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     if len(frames) and np.any(np.diff(frames) == 0):
         f = int(frames[np.flatnonzero(np.diff(frames) == 0)[0]])
         raise FitError(f"fit: a track has two rows in frame {f}")
-    good = np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1)
+    with np.errstate(invalid="ignore"):
+        good = np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1) & (
+            np.linalg.norm(p2 - p1, axis=1) > 0)
+    if not good.any():
+        return _unmeasured(frames)
     pieces = _pieces(frames, good, prm.max_gap)
     if len(pieces) > 1:
-        # a fragment between two long gaps with too few frames for a fit gives no velocity: left out
+        # a piece with too few frames for a fit (between two long gaps, or at a track's end) gives no
+        # velocity: left out
         kept = [(a, b) for a, b in pieces if good[a:b].sum() >= prm.min_frames]
         pieces = kept or [max(pieces, key=lambda r: int(good[r[0]:r[1]].sum()))]
     if len(pieces) > 1:
@@ -316,18 +324,25 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
 
 
 def _pieces(frames: np.ndarray, good: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
-    """Row ranges [a, b) of the pieces of a sorted track split at runs of more than `max_gap` missing frames
-    (rows without finite endpoints count as missing; the rows inside a gap belong to no piece).
+    """Row ranges [a, b) of the pieces of a sorted track: from its first good row to its last (rows without a
+    finite rod before and after are not measured), split at runs of more than `max_gap` missing frames (the
+    rows inside such a gap belong to no piece; 0: never split). `good` has at least one row.
     """
     rows = np.flatnonzero(good)
-    if max_gap <= 0 or len(rows) < 2:
-        return [(0, len(frames))]
-    cut = np.flatnonzero(np.diff(frames[rows]) - 1 > max_gap)
-    if not len(cut):
-        return [(0, len(frames))]
-    starts = np.r_[0, rows[cut + 1]]
-    ends = np.r_[rows[cut] + 1, len(frames)]
+    cut = np.flatnonzero(np.diff(frames[rows]) - 1 > max_gap) if max_gap > 0 else np.zeros(0, np.int64)
+    starts = np.r_[rows[0], rows[cut + 1]]
+    ends = np.r_[rows[cut] + 1, rows[-1] + 1]
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def _unmeasured(frames: np.ndarray) -> TrackFit:
+    """The fit of a track without one measured rod: NaN on every frame (``/fit`` gets no rows of it)."""
+    n = int(frames[-1]) - int(frames[0]) + 1
+    nan3 = np.full((n, 3), np.nan)
+    empty3 = np.zeros((0, 3))
+    return TrackFit(np.arange(int(frames[0]), int(frames[-1]) + 1), np.zeros(n, bool), nan3, nan3.copy(),
+                    nan3.copy(), nan3.copy(), np.zeros(0), empty3, np.zeros(0), np.zeros(0), empty3,
+                    np.full(3, np.nan), nan3.copy(), nan3.copy())
 
 
 def _joined(fits: list[TrackFit]) -> TrackFit:
@@ -503,9 +518,17 @@ def _axis_at(fit: TrackFit, t: np.ndarray, max_noise: float = 1.0) -> np.ndarray
 
 
 def _dv_at(fit: TrackFit, f: float) -> np.ndarray:
-    i = int(np.clip(round(f - fit.frames[0]), 1, len(fit.frames) - 1))
-    a = max(i - 2, 0)
-    b = min(i + 2, len(fit.frames) - 1)
+    """Velocity change over ±2 frames around f, within the fitted piece that holds f (a split track has no
+    velocity inside its gaps).
+    """
+    n = len(fit.frames)
+    i = int(np.clip(round(f - fit.frames[0]), 1, n - 1))
+    fin = np.all(np.isfinite(fit.velocity), axis=1)
+    a, b = max(i - 2, 0), min(i + 2, n - 1)
+    while a < i and not fin[a]:
+        a += 1
+    while b > i and not fin[b]:
+        b -= 1
     return fit.velocity[b] - fit.velocity[a]
 
 
@@ -631,7 +654,8 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     Returns
     -------
     fit : Table
-        ``/fit`` rows for every frame of every track (sorted by particle, frame).
+        ``/fit`` rows for every frame of every track from its first measured rod to its last, except inside
+        the gaps it was split at (`FitParams.max_gap`), sorted by particle, frame.
     collisions : Table
         ``/collisions``.
     """
@@ -670,8 +694,22 @@ def track_data(results: Iterable[tuple[int, int, TrackFit]]) -> dict[int, TrackD
     dict
         Track id → `tracker.collisions.TrackData`.
     """
-    return {int(p): TrackData(f.frames, f.center, f.axis, f.center_raw, f.noise, f.kink_frames, int(rt))
+    return {int(p): TrackData(f.frames, f.center, f.axis, f.center_raw, f.noise,
+                              np.sort(np.r_[f.kink_frames, _gap_cuts(f)]), int(rt))
             for p, rt, f in results if f.center_raw is not None and np.all(np.isfinite(f.noise))}
+
+
+def _gap_cuts(f: TrackFit) -> np.ndarray:
+    """The middle of each gap a track's fit was split at (no fitted centre there), as cuts for the kink
+    tests of `tracker.collisions` (their windows must not reach across it).
+    """
+    hole = ~np.all(np.isfinite(f.center), axis=1)
+    if not hole.any():
+        return np.zeros(0)
+    edge = np.diff(np.r_[0, hole.astype(np.int8), 0])
+    starts, ends = np.flatnonzero(edge == 1), np.flatnonzero(edge == -1)
+    return f.frames[0] + (starts + ends - 1) / 2.0
+
 
 
 def _warm_up(prm: FitParams) -> None:

@@ -55,10 +55,10 @@ __all__ = [
 SOLVERS = ("fast", "cvxpy")
 
 #: Relative duality gap of the fast solvers and the cvxpy reference (Clarabel's gap and feasibility).
-#: Relative duality gap at which a stalled interior-point solve is still accepted.
-_STALL_GAP = 1e-8
 _RELTOL = 1e-11
 _CLARABEL_TOL = 1e-10
+#: Relative duality gap at which a stalled interior-point solve is still accepted (a stall seen: 5e-11).
+_STALL_GAP = 1e-9
 #: Cold start of the fast solver: the full-size interior point stops at this relative gap, and its rows with a
 #: slope change above _COLD_REL of the largest are the active set's first knots.
 _COLD_GAP = 1e-8

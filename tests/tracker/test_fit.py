@@ -197,6 +197,63 @@ def test_a_fragment_between_two_long_gaps_is_left_out():
     assert np.all(np.isfinite(f.noise))
 
 
+def test_unmeasured_rows_are_not_fitted():
+    """Rows without a finite rod (single-view rows linked into a track, rows with p1 = p2) are missing frames:
+    at a track's ends they give no /fit rows (nothing is extrapolated), in a long run they split it, and a
+    track without one measured rod gives none at all."""
+    frames, p1, p2, _, _ = rotating_rod(n=120, seed=2)
+    a, b = p1.copy(), p2.copy()
+    a[:10] = b[:10] = np.nan
+    a[100:] = np.nan
+    f = fit_track(frames, a, b, fps=FPS)
+    assert f.frames[0] == 10 and f.frames[-1] == 99 and np.all(np.isfinite(f.center))
+    a, b = p1.copy(), p2.copy()
+    a[40:60] = b[40:60]                                      # zero length: no rod
+    f = fit_track(frames, a, b, fps=FPS)
+    assert np.all(np.isnan(f.center[40:60])) and np.all(np.isfinite(f.center[:40]))
+    rods = rods_table(n_rods=3)
+    gone = rods["particle"] == 1
+    rods.columns["p1"][gone] = np.nan
+    fit, _ = fit_rods(rods, mixture())
+    assert set(np.unique(fit["particle"])) == {0, 2}
+
+
+def test_the_kink_tests_stop_at_a_split_gap():
+    """The partner completion's and the wall probe's windows (`tracker.collisions`) end at a gap the fit was
+    split at: a wrong link across a 5-frame gap (max_gap 3) shows no kink to them either."""
+    from tracker.collisions import _free_kink, _window
+
+    frames, p1, p2, _, _ = rotating_rod(n=200, seed=4)
+    keep = (frames < 60) | (frames >= 65)
+    off = np.where((frames >= 65)[:, None], np.array([0.006, -0.004, 0.002]), 0.0)
+    f = fit_track(frames[keep], (p1 + off)[keep], (p2 + off)[keep], fps=FPS, params=FitParams(max_gap=3))
+    assert len(f.kink_frames) == 0
+    tr = fit_mod.track_data([(0, 1, f)])[0]
+    np.testing.assert_allclose(tr.knots, [62.0])
+    for t0 in (57.0, 68.0):
+        ts, _ = _window(tr, t0, 10.0, 8)
+        assert np.all(ts < 62) or np.all(ts > 62)
+    assert _free_kink(tr, 66.0, fps=FPS)[0] < 9.0
+
+
+def test_omega_events_next_to_a_split_gap_have_a_velocity_change():
+    """An ω jump two frames before a split gap (omega_events on) takes its velocity change inside its piece."""
+    n = 140
+    t = np.arange(n) / FPS
+    c = np.array([0.1, -0.05, 0.02]) * t[:, None]
+    prm = FitParams(omega_events=True)
+    keep = (np.arange(n) < 40) | (np.arange(n) >= 60)
+    rng = np.random.default_rng(1)
+    ang = np.where(t * FPS < 37.25, 8 * t, 8 * 0.3725 + 80 * (t - 0.3725))
+    u = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n)])
+    p1 = c - 0.005 * u + rng.normal(size=(n, 3)) * 2e-4
+    p2 = c + 0.005 * u + rng.normal(size=(n, 3)) * 2e-4
+    f = fit_track(np.arange(n)[keep], p1[keep], p2[keep], fps=FPS, params=prm)
+    ev = fit_mod._events_of(f, 0, 1, prm)
+    assert len(ev["frame"]) and np.all(np.isfinite(ev["dv"]))
+    fit_mod.assemble([(0, 1, f)], mixture(), params=prm)
+
+
 def correlated_track(seed, rho, n=300, sigma=2e-4, kink=150.3):
     """A rod along x with one velocity kink, its two ends sharing AR(1) position errors (lag-1 correlation
     rho, standard deviation sigma per axis): errors that persist over frames, as a partly hidden end or a

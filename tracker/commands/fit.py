@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"fit: {summary['tracks']} tracks, {summary['rows']} rows, {summary['collisions']} collisions "
               f"({summary['wall']} wall, {summary['particle']} particle) -> {path}")
         g = summary["residual_noise_scale"]
-        print("fit: residual noise scale " + " / ".join(f"{x:.2f}" for x in g)
-              + " (x / y / z; white noise about 0.9: above 1.25 the errors persist over frames, see --noise-scale)")
+        if all(x == x for x in g):
+            print("fit: residual noise scale " + " / ".join(f"{x:.2f}" for x in g) + " (x / y / z; white noise "
+                  "about 0.9: above 1.25 the errors persist over frames, see --noise-scale)")
     return 0
