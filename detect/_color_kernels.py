@@ -721,8 +721,8 @@ def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
     wmax = np.empty((per - 1, ncls), np.int64)
     nanch = na // per
     amax = np.empty((nanch, per - 1, ncls), np.int64)
+    # the best so far: score, offset, class slot and angle index (its angle is angles[best_i])
     best = -1e18
-    best_a = 0.0
     best_r = 0.0
     best_c = -1
     best_i = na
@@ -732,11 +732,7 @@ def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
                               wext, wmax)
         amax[j] = wmax
         if sc >= 0:
-            best = s
-            best_a = angles[ia]
-            best_r = sr
-            best_c = sc
-            best_i = ia
+            best, best_r, best_c, best_i = s, sr, sc, ia
     bound = np.full(na, -1, np.int64)
     for ia in range(na):
         d = ia % per
@@ -763,14 +759,10 @@ def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
         s, sr, sc = _scan_one(dx, dy, base, angles[ia], rmax, flat, hist, bands, total, cum, off, thr,
                               none_e, none_m)
         if sc >= 0:
-            best = s
-            best_a = angles[ia]
-            best_r = sr
-            best_c = sc
-            best_i = ia
+            best, best_r, best_c, best_i = s, sr, sc, ia
     if best_c < 0 or best <= 0.0:
         return _scan_bins(dx, dy, slot, bands, angles, rmax, hist, cum, True)
-    return best, best_a, best_r, best_c
+    return best, angles[best_i], best_r, best_c
 
 
 @njit(cache=True, nogil=True)
