@@ -305,6 +305,11 @@ def _solve_fast(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int,
     lw = np.ascontiguousarray(lw, dtype=np.float64)
     if order == 1 and k == 1:
         return _fused_lasso(y[:, 0], m, lw)[:, None], None
+    if order == 1 and not np.all(m > 0):
+        # exact reduction to the observed frames (`_collapse_missing`)
+        obs, lw_eff, at = _collapse_missing(m, lw)
+        xo, _ = _solve_fast(np.ascontiguousarray(y[obs]), np.ascontiguousarray(m[obs]), lw_eff, 1)
+        return _expand_missing(xo, obs, at, n), None
     if order in (1, 2):
         if warm is None:
             # cold start: the full-size interior-point method to a moderate gap gives the knots (and a point
@@ -345,14 +350,14 @@ def _solve_interior(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int) ->
     return x
 
 
-def _fused_lasso(y: np.ndarray, m: np.ndarray, lw: np.ndarray) -> np.ndarray:
-    """Exact scalar order-1 solve: missing frames collapse into one edge of the smallest weight."""
-    from tracker import _tf_kernels as kern
-
-    n = len(y)
+def _collapse_missing(m: np.ndarray, lw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Order 1: the observed frames, the weight of each edge between consecutive observed frames and the edge
+    a jump across them sits at. Between observed frames a < b the free frames cost at least
+    min_{a <= e < b} lw_e · ‖x_b − x_a‖ (triangle inequality), which one jump at that edge attains, so the
+    problem on the observed frames alone is exact (and well posed: with missing frames the full-size problem
+    has a flat direction wherever those weights tie, on which the interior-point method can stall).
+    """
     obs = np.flatnonzero(m > 0)
-    # edge e joins frames e and e + 1; between consecutive observed frames a < b the chain of free frames
-    # costs min_{a <= e < b} lw_e · |x_b − x_a| and the jump sits at that edge
     lw_eff = np.empty(len(obs) - 1)
     at = np.empty(len(obs) - 1, np.int64)
     for i in range(len(obs) - 1):
@@ -360,15 +365,28 @@ def _fused_lasso(y: np.ndarray, m: np.ndarray, lw: np.ndarray) -> np.ndarray:
         e = int(np.argmin(seg))
         lw_eff[i] = seg[e]
         at[i] = obs[i] + e
-    xo = np.empty(len(obs))
-    kern.fused_lasso_dp(np.ascontiguousarray(y[obs]), np.ascontiguousarray(m[obs]), lw_eff, xo)
-    x = np.empty(n)
+    return obs, lw_eff, at
+
+
+def _expand_missing(xo: np.ndarray, obs: np.ndarray, at: np.ndarray, n: int) -> np.ndarray:
+    """The full-size order-1 solution from the observed frames' (`_collapse_missing`)."""
+    x = np.empty((n,) + xo.shape[1:])
     x[: obs[0] + 1] = xo[0]
     for i in range(len(obs) - 1):
         x[obs[i]: at[i] + 1] = xo[i]
         x[at[i] + 1: obs[i + 1] + 1] = xo[i + 1]
     x[obs[-1]:] = xo[-1]
     return x
+
+
+def _fused_lasso(y: np.ndarray, m: np.ndarray, lw: np.ndarray) -> np.ndarray:
+    """Exact scalar order-1 solve: missing frames collapse into one edge of the smallest weight."""
+    from tracker import _tf_kernels as kern
+
+    obs, lw_eff, at = _collapse_missing(m, lw)
+    xo = np.empty(len(obs))
+    kern.fused_lasso_dp(np.ascontiguousarray(y[obs]), np.ascontiguousarray(m[obs]), lw_eff, xo)
+    return _expand_missing(xo, obs, at, len(y))
 
 
 _CVX_CACHE: dict[tuple[int, int, int], tuple] = {}

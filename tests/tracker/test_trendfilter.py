@@ -552,3 +552,29 @@ def test_a_stall_just_short_of_the_tolerance_is_accepted():
     xc = tf.trend_filter(y, lam=1.0, weights=lw, mask=m, order=2, solver="cvxpy")
     obj = tf.objective(y, x, lam=1.0, weights=lw, mask=m, order=2)
     assert obj <= tf.objective(y, xc, lam=1.0, weights=lw, mask=m, order=2) * (1 + 1e-6)
+
+
+def test_order_one_with_missing_frames_is_solved_on_the_observed_frames():
+    """The ω fit of a real track (228 frames, three runs of 5, 3 and 23 missing frames, reweighted penalty):
+    the full-size interior-point problem has a flat direction inside the runs and stalled at a relative gap
+    of 3e-9 (`rodtrack fit` stopped with a TrendFilterError). Collapsing each run into its edge of smallest
+    weight is exact (`_collapse_missing`) and the reduced problem is well posed."""
+    from pathlib import Path
+
+    d = np.load(Path(__file__).parents[1] / "data" / "trendfilter_order1_stall.npz")
+    y, m, lw = d["y"], d["m"], d["lw"]
+    x0 = tf._fill_missing(y, m)
+    info = kern.pdip_solve(y, m, lw, 1, x0, tf._RELTOL, 200)
+    assert info[1] == 2 and info[2] > tf._STALL_GAP * abs(info[3])    # the stall this guards
+    x, _ = tf._solve_fast(y, m, lw, 1)
+    xc = tf.trend_filter(y, lam=1.0, weights=lw, mask=m, order=1, solver="cvxpy")
+    obj = tf.objective(y, x, lam=1.0, weights=lw, mask=m, order=1)
+    oc = tf.objective(y, xc, lam=1.0, weights=lw, mask=m, order=1)
+    assert obj <= oc * (1 + 1e-9) and rel_gap(obj, oc) < 1e-6
+    np.testing.assert_allclose(x[m > 0], xc[m > 0], atol=1e-4 * np.ptp(y))
+    # each run's jump sits at its edge of smallest weight: constant on either side of it
+    obs = np.flatnonzero(m > 0)
+    for a, b in zip(obs[:-1], obs[1:], strict=True):
+        if b - a > 1:
+            e = a + int(np.argmin(lw[a:b]))
+            assert np.all(x[a:e + 1] == x[a]) and np.all(x[e + 1:b + 1] == x[b])
