@@ -7,12 +7,18 @@ Per track (rows of ``/rods`` with one particle id ≥ 0):
    last (frames without a finite rod are missing; the axis sign is kept continuous, u·u_prev > 0); a run of
    more than `FitParams.max_gap` missing frames splits the track into pieces fitted on their own, with no
    ``/fit`` rows inside the gap;
-2. centre: `tracker.trendfilter.fit_trend` of order 2 → continuous piecewise-linear centre, velocity
-   (slope · fps), kinks with sub-frame times and velocity changes;
-3. angular velocity ω⊥ = u × du/dt from central differences of the axis (spin about the long axis is not
+2. *jumps* in the measured centres (a frame-to-frame step far longer than the rod's steps around it and than
+   the noise: the track went on with another rod, or the reconstruction jumped) split the track there; a jump
+   that comes back within a few frames is a spike, whose frames are left out (`FitParams.jump_ratio`);
+3. centre: `tracker.trendfilter.fit_trend` of order 2 → continuous piecewise-linear centre, velocity
+   (slope · fps), kinks with sub-frame times and velocity changes; *excursions* (kinks a few frames apart
+   whose velocity changes cancel, far faster than the rod before and after) are measurement errors the fit
+   followed: their frames are left out, or the piece is split where the positions stay shifted, and the
+   piece is fitted again (`FitParams.excursion_ratio`);
+4. angular velocity ω⊥ = u × du/dt from central differences of the axis (spin about the long axis is not
    observable), a centred moving average, then `fit_trend` of order 1 (piecewise constant) with the noise
    level of the unsmoothed ω; its jumps far from a centre kink can be events too (`omega_events`, off);
-4. `tracker.collisions.classify_events` on the events of all tracks: wall / particle and partner. An event
+5. `tracker.collisions.classify_events` on the events of all tracks: wall / particle and partner. An event
    carries the centre and the *observed* axis at its time (the smoothed axis lags a rod whose rotation
    changes at the hit; `event_axis_noise`), and the tracks themselves for the partner completion
    (`track_data`: an event without a partner looks for the opposite kink in the measured centres of the rods at
@@ -55,6 +61,22 @@ __all__ = [
     "track_data",
     "tracks_of",
 ]
+
+
+# a jump: a step between two measured frames longer than `jump_ratio` times the median step of the
+# _JUMP_WINDOW steps on either side and than _JUMP_NOISE noise levels (of the step); one that returns (the
+# positions after it within half a jump of those before) within _SPIKE_FRAMES frames is a spike
+_JUMP_WINDOW = 6
+_JUMP_NOISE = 8.0
+_SPIKE_FRAMES = 3
+# an excursion's velocity changes cancel to at most this fraction of the largest (the velocity returns); one
+# that leaves the positions shifted by more than _EXCURSION_SHIFT noise levels but less than _EXCURSION_REACH
+# rod lengths splits the piece (a larger shift is motion)
+_EXCURSION_CANCEL = 0.5
+_EXCURSION_SHIFT = 5.0
+_EXCURSION_REACH = 0.25
+# fits of a piece again without its excursions, at most
+_EXCURSION_ROUNDS = 3
 
 
 class FitError(ValueError):
@@ -107,6 +129,26 @@ class FitParams:
         ``/fit`` has no rows inside it (the motion there is not measured); a piece with fewer than
         `min_frames` measured rods is left out. 0: every gap is bridged. Frames before a track's first
         measured rod and after its last are never fitted.
+    jump_ratio : float
+        A step of the measured centre between two measured frames longer than this many times the median of
+        the rod's steps over the 6 frames on either side (and than 8 noise levels) is not motion: the track
+        went on with another rod (a wrong link without a gap) or the reconstruction jumped. The track is split
+        there as at a long gap; a jump that comes back within 3 frames (a spike: an end found wrong for a frame
+        or two) leaves those frames out of the fit instead. Unchecked, the fit bridges a jump by a ramp and
+        kinks at many times the rod's speed. 0: off.
+    excursion_ratio : float
+        After the fit: kinks less than `excursion_frames` apart whose velocity changes cancel (their sum is at
+        most half the largest: the velocity returns to where it was), with the velocity between them more
+        than this many times the rod's speed before and after away from it, are a measurement error the fit
+        followed (a spike smaller than a jump, a few frames off). Positions that come back (a shift of at most
+        5 noise levels) leave those frames out of the fit; positions that stay shifted by less than a quarter
+        of the rod's length (an end found wrong for a few frames) split the piece there, with no ``/fit`` rows
+        on those frames; a larger shift is taken for motion. The piece is fitted again (three rounds at most).
+        Real motion does this only with two collisions within `excursion_frames` whose impulses cancel, at
+        several times the rod's speed: in the dense excitation of a whole simulated drop (96 rods, 9.2 s) 5
+        times, each moving the rod about a length, which the quarter-length limit keeps. 0: off.
+    excursion_frames : float
+        Longest excursion, frames.
     """
 
     kink_cost: float = 6.0
@@ -122,8 +164,15 @@ class FitParams:
     solver: str = "fast"
     noise_scale: float | tuple[float, float, float] = 1.0
     max_gap: int = 10
+    jump_ratio: float = 8.0
+    excursion_ratio: float = 4.0
+    excursion_frames: float = 8.0
 
     def __post_init__(self) -> None:
+        for name in ("jump_ratio", "excursion_ratio", "excursion_frames"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+                raise FitError(f"fit: {name} must be a finite number >= 0, got {v!r}")
         for name in ("kink_cost", "omega_kink_cost", "eps"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -179,6 +228,9 @@ class TrackFit:
     center_raw : (n, 3) float ndarray, optional
         Measured centres, NaN on missing frames (the partner completion of `classify_events` tests them for
         a kink a partner predicts).
+    splits : (S,) float ndarray, optional
+        Sub-frame times between the pieces the fit was split into (long gaps, jumps): halfway between one
+        piece's last frame and the next one's first.
     """
 
     frames: np.ndarray
@@ -195,6 +247,7 @@ class TrackFit:
     noise: np.ndarray
     axis_raw: np.ndarray | None = None
     center_raw: np.ndarray | None = None
+    splits: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -311,28 +364,138 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
             np.linalg.norm(p2 - p1, axis=1) > 0)
     if not good.any():
         return _unmeasured(frames)
-    pieces = _pieces(frames, good, prm.max_gap)
+    starts = np.zeros(0, np.int64)
+    if prm.jump_ratio > 0:
+        spike, starts = _jumps(frames, (p1 + p2) / 2, good, prm.jump_ratio)
+        if spike.any():
+            good = good & ~spike
+            p1, p2 = p1.copy(), p2.copy()
+            p1[spike] = p2[spike] = np.nan
+    pieces = _pieces(frames, good, prm.max_gap, starts)
     if len(pieces) > 1:
         # a piece with too few frames for a fit (between two long gaps, or at a track's end) gives no
         # velocity: left out
         kept = [(a, b) for a, b in pieces if good[a:b].sum() >= prm.min_frames]
         pieces = kept or [max(pieces, key=lambda r: int(good[r[0]:r[1]].sum()))]
-    if len(pieces) > 1:
-        return _joined([_fit_piece(frames[a:b], p1[a:b], p2[a:b], fps, prm) for a, b in pieces])
-    a, b = pieces[0]
-    return _fit_piece(frames[a:b], p1[a:b], p2[a:b], fps, prm)
+    fits = [f for a, b in pieces for f in _fit_clean(frames[a:b], p1[a:b], p2[a:b], good[a:b], fps, prm)]
+    if not fits:
+        return _unmeasured(frames)
+    return fits[0] if len(fits) == 1 else _joined(fits)
 
 
-def _pieces(frames: np.ndarray, good: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
+def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Jumps in a track's measured centres (`FitParams.jump_ratio`): the rows of spikes (to leave out) and
+    the rows after the other jumps (where a piece must start).
+    """
+    rows = np.flatnonzero(good)
+    spike = np.zeros(len(frames), bool)
+    none = np.zeros(0, np.int64)
+    w = _JUMP_WINDOW
+    if len(rows) < 2 * w + 2:
+        return spike, none
+    f, x = frames[rows], c[rows]
+    dt = np.diff(f)
+    step = np.linalg.norm(np.diff(x, axis=0), axis=1)
+    speed = np.r_[np.full(w, np.nan), step / dt, np.full(w, np.nan)]
+    around = np.lib.stride_tricks.sliding_window_view(speed, 2 * w + 1)
+    ref = np.nanmedian(np.delete(around, w, axis=1), axis=1)
+    grid = np.zeros((int(f[-1] - f[0]) + 1, 3))
+    grid[f - f[0]] = x
+    on = np.zeros(len(grid), bool)
+    on[f - f[0]] = True
+    sigma = noise_level(grid, mask=on, order=2)
+    big = np.flatnonzero((step > ratio * ref * dt) & (step > _JUMP_NOISE * math.sqrt(2 * np.sum(sigma ** 2))))
+    starts = []
+    i = 0
+    while i < len(big):
+        a = big[i]
+        back = next((k for k in range(i + 1, len(big)) if f[big[k]] - f[a + 1] < _SPIKE_FRAMES
+                     and np.linalg.norm(x[big[k] + 1] - x[a]) < 0.5 * step[a]), None)
+        if back is None:
+            starts.append(rows[a + 1])
+            i += 1
+        else:
+            spike[rows[a + 1: big[back] + 1]] = True
+            i = back + 1
+    return spike, np.asarray(starts, np.int64)
+
+
+def _fit_clean(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, good: np.ndarray, fps: float,
+               prm: FitParams, rounds: int = _EXCURSION_ROUNDS) -> list[TrackFit]:
+    """`_fit_piece` on one piece, fitted again without its excursions (`FitParams.excursion_ratio`): their
+    frames left out, or the piece split there; the fits of what is left, in frame order (none when no part
+    keeps `min_frames` measured rods).
+    """
+    fit = _fit_piece(frames, p1, p2, fps, prm)
+    if rounds == 0 or prm.excursion_ratio == 0 or len(fit.kink_frames) < 2:
+        return [fit]
+    spike, drop = _excursions(fit, fps, prm, float(np.nanmedian(np.linalg.norm(p2 - p1, axis=1))))
+    rel = frames - int(fit.frames[0])
+    spike, drop = spike[rel] & good, drop[rel]
+    if not (spike.any() or drop.any()):
+        return [fit]
+    good = good & ~spike & ~drop
+    p1, p2 = p1.copy(), p2.copy()
+    p1[spike] = p2[spike] = np.nan
+    out = []
+    # the parts between dropped frames, each from its first measured rod to its last
+    edge = np.diff(np.r_[1, drop.astype(np.int8), 1])
+    for a, b in zip(np.flatnonzero(edge == -1), np.flatnonzero(edge == 1), strict=True):
+        rows = a + np.flatnonzero(good[a:b])
+        if len(rows) >= prm.min_frames:
+            a, b = rows[0], rows[-1] + 1
+            out += _fit_clean(frames[a:b], p1[a:b], p2[a:b], good[a:b], fps, prm, rounds - 1)
+    return out
+
+
+def _excursions(fit: TrackFit, fps: float, prm: FitParams, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """The frames of a piece's excursions (`FitParams.excursion_ratio`; `length`: the rod's, m): those to
+    leave out of the fit (the positions come back) and those to drop, splitting the piece (they stay shifted,
+    by less than a quarter of the length); two (n,) bool arrays over `fit.frames`.
+    """
+    t = fit.frames.astype(np.float64)
+    kf, dv = fit.kink_frames, fit.kink_dv
+    # segment velocities: before the first kink, then after each
+    v = np.concatenate([fit.velocity[:1], fit.velocity[:1] + np.cumsum(dv, axis=0)])
+    speed = np.linalg.norm(v, axis=1)
+    spike = np.zeros(len(t), bool)
+    drop = np.zeros(len(t), bool)
+    for p in range(len(kf) - 1):
+        for q in range(p + 1, len(kf)):
+            if kf[q] - kf[p] >= prm.excursion_frames:
+                break
+            changes = dv[p:q + 1]
+            if np.linalg.norm(changes.sum(axis=0)) > _EXCURSION_CANCEL * np.linalg.norm(changes, axis=1).max():
+                continue
+            inside = v[p + 1:q + 1] - 0.5 * (v[p] + v[q + 1])
+            if np.linalg.norm(inside, axis=1).max() <= prm.excursion_ratio * max(speed[p], speed[q + 1]):
+                continue
+            frames = (t > kf[p]) & (t < kf[q])
+            if not frames.any():
+                frames = t == np.round(0.5 * (kf[p] + kf[q]))
+            shift = np.sum(inside * np.diff(kf[p:q + 1])[:, None], axis=0) / fps
+            if np.linalg.norm(shift / fit.noise) <= _EXCURSION_SHIFT:
+                spike |= frames
+            elif np.linalg.norm(shift) < _EXCURSION_REACH * length:
+                drop |= frames
+    return spike, drop
+
+
+def _pieces(frames: np.ndarray, good: np.ndarray, max_gap: int,
+            starts: np.ndarray | None = None) -> list[tuple[int, int]]:
     """Row ranges [a, b) of the pieces of a sorted track: from its first good row to its last (rows without a
     finite rod before and after are not measured), split at runs of more than `max_gap` missing frames (the
-    rows inside such a gap belong to no piece; 0: never split). `good` has at least one row.
+    rows inside such a gap belong to no piece; 0: never split) and before the good rows `starts` (jumps).
+    `good` has at least one row.
     """
     rows = np.flatnonzero(good)
     cut = np.flatnonzero(np.diff(frames[rows]) - 1 > max_gap) if max_gap > 0 else np.zeros(0, np.int64)
-    starts = np.r_[rows[0], rows[cut + 1]]
+    if starts is not None and len(starts):
+        cut = np.union1d(cut, np.searchsorted(rows, starts) - 1)
+        cut = cut[(cut >= 0) & (cut < len(rows) - 1)]
+    starts_ = np.r_[rows[0], rows[cut + 1]]
     ends = np.r_[rows[cut] + 1, rows[-1] + 1]
-    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+    return list(zip(starts_.tolist(), ends.tolist(), strict=True))
 
 
 def _unmeasured(frames: np.ndarray) -> TrackFit:
@@ -347,7 +510,8 @@ def _unmeasured(frames: np.ndarray) -> TrackFit:
 
 def _joined(fits: list[TrackFit]) -> TrackFit:
     """One TrackFit of the pieces of a track: every frame from the first piece's first to the last's last, NaN
-    (and unobserved) inside the gaps; the noise of the piece with the most observed frames that has one.
+    (and unobserved) inside the gaps, the splits halfway between the pieces; the noise of the piece with the
+    most observed frames that has one.
     """
     f0, f1 = int(fits[0].frames[0]), int(fits[-1].frames[-1])
     n = f1 - f0 + 1
@@ -364,7 +528,8 @@ def _joined(fits: list[TrackFit]) -> TrackFit:
            ("kink_frames", "kink_dv", "kink_significance", "omega_frames", "omega_jumps")}
     return TrackFit(np.arange(f0, f1 + 1), obs, arrays["center"], arrays["velocity"], arrays["axis"],
                     arrays["omega"], cat["kink_frames"], cat["kink_dv"], cat["kink_significance"],
-                    cat["omega_frames"], cat["omega_jumps"], noise, arrays["axis_raw"], arrays["center_raw"])
+                    cat["omega_frames"], cat["omega_jumps"], noise, arrays["axis_raw"], arrays["center_raw"],
+                    np.array([(a.frames[-1] + b.frames[0]) / 2.0 for a, b in zip(fits[:-1], fits[1:], strict=True)]))
 
 
 def _fit_piece(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, fps: float, prm: FitParams) -> TrackFit:
@@ -700,16 +865,10 @@ def track_data(results: Iterable[tuple[int, int, TrackFit]]) -> dict[int, TrackD
 
 
 def _gap_cuts(f: TrackFit) -> np.ndarray:
-    """The middle of each gap a track's fit was split at (no fitted centre there), as cuts for the kink
-    tests of `tracker.collisions` (their windows must not reach across it).
+    """Where a track's fit was split (`TrackFit.splits`: long gaps, jumps), as cuts for the kink tests of
+    `tracker.collisions` (their windows must not reach across).
     """
-    hole = ~np.all(np.isfinite(f.center), axis=1)
-    if not hole.any():
-        return np.zeros(0)
-    edge = np.diff(np.r_[0, hole.astype(np.int8), 0])
-    starts, ends = np.flatnonzero(edge == 1), np.flatnonzero(edge == -1)
-    return f.frames[0] + (starts + ends - 1) / 2.0
-
+    return np.zeros(0) if f.splits is None else f.splits
 
 
 def _warm_up(prm: FitParams) -> None:

@@ -559,7 +559,8 @@ def fit_trend(Y, *, kink_cost: float = 12.0, mask=None, order: int = 2, solver: 
             break
         prev = key
     raw = np.asarray(prev if prev is not None else (), dtype=np.int64)
-    values, deriv, knots, jumps, sig = _polish(ys, m, raw, order, cost=kink_cost)
+    values, deriv, knots, jumps, sig = _polish(ys, m, raw, order, cost=kink_cost,
+                                               bends=_diff(x, order)[raw] if order == 2 else None)
     if min_significance > 0 and len(knots):
         keep = sig >= min_significance
         if not keep.all():
@@ -591,20 +592,30 @@ def _clusters(kinks: np.ndarray) -> list[np.ndarray]:
     return np.split(kinks, breaks)
 
 
-def _runs(kinks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First and last row (float) of each run of consecutive kink rows (`_clusters` without the split)."""
+def _runs(kinks: np.ndarray, bends: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """First and last row (float) of each run of consecutive kink rows (`_clusters` without the split).
+
+    With `bends` (the rows of D X at the kinks), a run also ends where the next row bends the other way
+    (negative dot product): one kink between two frames shows in two neighbouring rows bending alike, while
+    two rows bending against each other are two kinks a frame apart (the ramp of a jump in the positions, the
+    two sides of a spike), which one knot cannot fit.
+    """
     kinks = np.asarray(kinks, dtype=np.float64)
     if len(kinks) == 0:
         return np.zeros(0), np.zeros(0)
-    br = np.flatnonzero(np.diff(kinks) > 1)
+    split = np.diff(kinks) > 1
+    if bends is not None:
+        split |= np.einsum("ij,ij->i", bends[:-1], bends[1:]) < 0
+    br = np.flatnonzero(split)
     return kinks[np.r_[0, br + 1]], kinks[np.r_[br, len(kinks) - 1]]
 
 
 def _polish(y: np.ndarray, m: np.ndarray, kinks: np.ndarray, order: int, *, times: np.ndarray | None = None,
-            cost: float | None = None):
+            cost: float | None = None, bends: np.ndarray | None = None):
     """Least squares with the kinks fixed; sub-frame kink times from the adjoining lines (order 2).
 
-    Kinks in neighbouring rows of D form one kink. With `cost`, kinks whose removal raises ½ χ² by less than
+    Kinks in neighbouring rows of D form one kink, unless they bend against each other (`bends`, the rows of
+    D X at the kinks; `_runs`). With `cost`, kinks whose removal raises ½ χ² by less than
     `cost` are removed one at a time (weakest first), so that every kink kept pays for itself.
 
     Returns values, derivative (order 2) or values (order 1), knot times, jumps, significance — all in the
@@ -620,7 +631,7 @@ def _polish(y: np.ndarray, m: np.ndarray, kinks: np.ndarray, order: int, *, time
                 times = _prune_constant(y, m, times, cost)
         return _polish_constant(y, m, times)
     if times is None:
-        first, last = _runs(kinks)
+        first, last = _runs(kinks, bends)
         # a row j of D² is centred on frame j + 1 (the mean of a run of consecutive rows is its midpoint)
         times = 0.5 * (first + last) + 1.0
         lo = first - 1.0

@@ -17,6 +17,8 @@ from tracker.fit import FitError, FitParams, angular_velocity, fit_file, fit_rod
 from tracker.store import Table
 
 FPS = 100.0
+# the checks for jumps and excursions off (`FitParams.jump_ratio`, `excursion_ratio`)
+RAW = {"jump_ratio": 0.0, "excursion_ratio": 0.0}
 
 
 def rotating_rod(n=200, *, seed=0, noise=2e-4, kink=None, ell=0.01, w=8.0):
@@ -172,7 +174,7 @@ def test_a_gap_longer_than_max_gap_splits_the_fit():
     keep = (frames < 60) | (frames >= 85)
     off = np.where((frames >= 85)[:, None], np.array([0.006, -0.004, 0.002]), 0.0)
     a, b = (p1 + off)[keep], (p2 + off)[keep]
-    bridged = fit_track(frames[keep], a, b, fps=FPS, params=FitParams(max_gap=30))
+    bridged = fit_track(frames[keep], a, b, fps=FPS, params=FitParams(max_gap=30, **RAW))
     split = fit_track(frames[keep], a, b, fps=FPS)
     assert len(bridged.kink_frames) == 3 and np.all(np.isfinite(bridged.center))
     err = np.linalg.norm(bridged.velocity - vel, axis=1)
@@ -186,6 +188,85 @@ def test_a_gap_longer_than_max_gap_splits_the_fit():
                   "rodtype": np.ones(keep.sum(), np.int16), "p1": a, "p2": b})
     fit, _ = fit_rods(rods, mixture())
     np.testing.assert_array_equal(fit["frame"], frames[keep])            # no /fit rows inside the gap
+
+
+
+def slow_rod(n=160, *, seed=0, noise=1e-4):
+    """A slow rod (20 mm/s, as in the cooling), not turning; frames, p1, p2, true velocity per frame."""
+    rng = np.random.default_rng(seed)
+    v = np.array([0.02, -0.01, 0.005])
+    c = v * (np.arange(n) / FPS)[:, None]
+    u = np.array([1.0, 0.0, 0.0])
+    p1 = c - 0.005 * u + rng.normal(size=(n, 3)) * noise
+    p2 = c + 0.005 * u + rng.normal(size=(n, 3)) * noise
+    return np.arange(n), p1, p2, np.repeat(v[None], n, axis=0)
+
+
+def test_a_spike_is_left_out_of_the_fit():
+    """Two frames 3 mm off (one camera's end found wrong): unchecked, the fit follows them with three kinks and
+    segments at about 15 times the rod's speed. The jump test (default) finds the step out and the step back
+    and leaves the two frames out; the excursion test alone (`jump_ratio` 0) finds the fit's kinks and leaves
+    the frames between them out. Either way no kink is left and the velocity is right everywhere."""
+    frames, p1, p2, vel = slow_rod(seed=1)
+    off = np.zeros((len(frames), 3))
+    off[70:72] = [0.0, 0.003, -0.0009]
+    raw = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(**RAW))
+    assert len(raw.kink_frames) == 3 and np.max(np.linalg.norm(raw.velocity - vel, axis=1)) > 0.25
+    for prm, left_out in ((FitParams(), {70, 71}), (FitParams(jump_ratio=0.0), {69, 70, 71})):
+        f = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=prm)
+        assert len(f.kink_frames) == 0
+        np.testing.assert_array_equal(f.frames, frames)
+        assert set(np.flatnonzero(~f.observed)) == left_out
+        assert np.all(np.isnan(f.center_raw[sorted(left_out)]))
+        assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
+
+
+def test_a_jump_splits_the_track():
+    """From frame 80 on the track follows another rod 8 mm away (a wrong link without a gap): unchecked, the
+    fit bridges the step by a ramp over 13 frames at 3 times the rod's speed with kinks at its ends (and one 40
+    frames before it); the jump test splits the track between frames 79 and 80, each side keeps its velocity
+    and no kink, and the kink tests of `tracker.collisions` stop there."""
+    frames, p1, p2, vel = slow_rod(seed=2)
+    off = np.where((frames >= 80)[:, None], np.array([0.006, -0.005, 0.002]), 0.0)
+    raw = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(**RAW))
+    assert len(raw.kink_frames) == 3 and np.max(np.linalg.norm(raw.velocity - vel, axis=1)) > 0.03
+    f = fit_track(frames, p1 + off, p2 + off, fps=FPS)
+    assert len(f.kink_frames) == 0 and f.observed.all()
+    np.testing.assert_array_equal(f.frames, frames)
+    np.testing.assert_allclose(f.splits, [79.5])
+    assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
+    np.testing.assert_allclose(fit_mod.track_data([(0, 1, f)])[0].knots, [79.5])
+
+
+def test_a_fast_end_is_cut_off():
+    """The last 4 frames of a track run off at 0.6 m/s (it took a wrong rod before it was lost): unchecked, they
+    end in a fast segment; each of their steps is a jump, and the fragments left are too short for a fit, so
+    those frames get no rows."""
+    frames, p1, p2, vel = slow_rod(seed=3)
+    off = np.zeros((len(frames), 3))
+    off[-4:] = np.outer(np.arange(1, 5), [0.006, 0.0, 0.0])
+    raw = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(**RAW))
+    assert np.linalg.norm(raw.velocity[-1]) > 0.3
+    f = fit_track(frames, p1 + off, p2 + off, fps=FPS)
+    assert len(f.kink_frames) == 0 and f.frames[-1] == frames[-5]
+    assert np.max(np.linalg.norm(f.velocity - vel[: len(f.frames)], axis=1)) < 0.003
+
+
+def test_two_real_collisions_a_few_frames_apart_are_kept():
+    """A rod sent back (−v) and, 5 frames later, forward again (+v), as between two rods: the velocity returns,
+    but the excursion is 2 times the rod's speed, not more than 4: both kinks and the reversed segment stay."""
+    rng = np.random.default_rng(4)
+    v = np.array([0.08, -0.04, 0.02])
+    t = np.arange(160.0)
+    s_ = np.where(t < 80, t, np.where(t < 85, 160 - t, t - 10))          # path length in frames
+    c = v * (s_ / FPS)[:, None]
+    u = np.array([0.0, 1.0, 0.0])
+    p1 = c - 0.005 * u + rng.normal(size=c.shape) * 5e-5
+    p2 = c + 0.005 * u + rng.normal(size=c.shape) * 5e-5
+    f = fit_track(t.astype(int), p1, p2, fps=FPS)
+    assert len(f.kink_frames) == 2 and np.all(np.abs(np.sort(f.kink_frames) - [80, 85]) < 0.6)
+    assert f.observed.all() and np.all(np.isfinite(f.center))
+    np.testing.assert_allclose(f.velocity[82], -v, atol=0.005)
 
 
 def test_a_fragment_between_two_long_gaps_is_left_out():
@@ -318,7 +399,10 @@ def test_fit_track_rejects_repeated_frames_and_bad_shapes():
                                                ({"noise_scale": 0.0}, "noise_scale"),
                                                ({"noise_scale": (1.0, 2.0)}, "noise_scale"),
                                                ({"noise_scale": (1.0, 2.0, float("nan"))}, "noise_scale"),
-                                               ({"max_gap": -1}, "max_gap"), ({"max_gap": 2.5}, "max_gap")])
+                                               ({"max_gap": -1}, "max_gap"), ({"max_gap": 2.5}, "max_gap"),
+                                               ({"excursion_ratio": -1.0}, "excursion_ratio"),
+                                               ({"excursion_frames": math.nan}, "excursion_frames"),
+                                               ({"jump_ratio": True}, "jump_ratio")])
 def test_fit_params_are_validated(kwargs, match):
     with pytest.raises(FitError, match=match):
         FitParams(**kwargs)
@@ -428,12 +512,16 @@ def test_cli_fit_and_its_errors(exp_file, tmp_path, capsys):
     after = store.read_table(exp_file, "fit")
     np.testing.assert_array_equal(before["velocity"], after["velocity"])
     assert main(["fit", str(tmp_path / "missing.h5"), "-q"]) == 2
-    for bad in (["--noise-scale", "1,2"], ["--noise-scale", "x"], ["--noise-scale", "-1"], ["--max-gap", "-2"]):
+    for bad in (["--noise-scale", "1,2"], ["--noise-scale", "x"], ["--noise-scale", "-1"], ["--max-gap", "-2"],
+                ["--jump-ratio", "-1"], ["--excursion-ratio", "nan"]):
         with pytest.raises(SystemExit) if bad[1] in ("1,2", "x") else contextlib.nullcontext():
             assert main(["fit", str(exp_file), "-q", *bad]) == 2
     np.testing.assert_array_equal(before["velocity"], store.read_table(exp_file, "fit")["velocity"])
     assert main(["fit", str(exp_file), "-q", "--noise-scale", "1,2,2", "--max-gap", "5"]) == 0
     assert list(store.read_table(exp_file, "fit").attrs["fit_noise_scale"]) == [1.0, 2.0, 2.0]
+    assert main(["fit", str(exp_file), "-q", "--jump-ratio", "0", "--excursion-ratio", "6"]) == 0
+    attrs = store.read_table(exp_file, "fit").attrs
+    assert attrs["fit_jump_ratio"] == 0.0 and attrs["fit_excursion_ratio"] == 6.0
     # hand-corrected /collisions are kept unless --force
     coll = store.read_table(exp_file, "collisions")
     coll.attrs["corrected"] = True

@@ -137,6 +137,15 @@ def batches(drop):
             for noise in (1e-4, 2e-4, 3e-4) for seed in (1, 2, 3)}
 
 
+def test_no_jump_or_excursion_on_the_dem_drop(batches):
+    """Real motion is never taken for a measurement error (`FitParams.jump_ratio`, `excursion_ratio`): on noise
+    draws 1–3 of every noise level no frame of the 48 rods is left out and no track is split, though the drop
+    is dense (a collision every few frames per rod, 0.3 m/s at the start)."""
+    for key, res in batches.items():
+        for _, _, f in res:
+            assert f.observed.all() and f.splits is None, key
+
+
 @pytest.fixture(scope="module")
 def draws(drop, fitted, batches):
     """Collision scores of noise draws 0–3 (draw 0 is `fitted`'s) per noise level."""

@@ -578,3 +578,21 @@ def test_order_one_with_missing_frames_is_solved_on_the_observed_frames():
         if b - a > 1:
             e = a + int(np.argmin(lw[a:b]))
             assert np.all(x[a:e + 1] == x[a]) and np.all(x[e + 1:b + 1] == x[b])
+
+
+def test_neighbouring_kink_rows_bending_against_each_other_are_two_knots():
+    """One kink between two frames shows in two neighbouring rows of D² X bending alike (one knot); two rows
+    bending against each other are two kinks a frame apart (the sides of a spike, the ramp of a jump). A
+    2-frame spike of 40 noise levels: with one knot per run the fit puts one knot on the spike and two 30
+    frames away from it (at 41 and 126: the spike pulls the least squares); with the runs split by direction
+    it has its three knots at the spike."""
+    first, last = tf._runs(np.array([10, 11, 30, 31, 32]), np.array([[1.0, 0.0], [0.5, 0.1], [1.0, 0.0],
+                                                                         [-1.0, 0.2], [0.8, 0.0]]))
+    np.testing.assert_array_equal(first, [10, 30, 31, 32])
+    np.testing.assert_array_equal(last, [11, 30, 31, 32])
+    np.testing.assert_array_equal(np.c_[tf._runs(np.array([3, 4, 9]))], [[3, 4], [9, 9]])
+    rng = np.random.default_rng(3)
+    y = np.outer(np.arange(160.0), [0.2, -0.1, 0.05]) + rng.normal(size=(160, 3))
+    y[70:72] += [0.0, 40.0, -12.0]
+    fit = tf.fit_trend(y, kink_cost=6.0, order=2, noise=1.0, min_significance=3.0)
+    assert len(fit.knots) == 3 and np.all(np.abs(fit.knots - [69.0, 70.5, 72.0]) < 0.6)

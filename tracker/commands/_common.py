@@ -55,6 +55,13 @@ def add_fit_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -
     parser.add_argument("--max-gap", type=int, default=None,
                         help="longest run of missing frames a track's fit bridges; a longer gap splits it "
                              "(default 10; 0: bridge every gap)")
+    parser.add_argument("--jump-ratio", type=float, default=None,
+                        help="a frame-to-frame step of a track's centre this many times its steps around it is a "
+                             "jump (wrong link, reconstruction error): the track is split there, or the frames "
+                             "of a spike are left out (default 8; 0: off)")
+    parser.add_argument("--excursion-ratio", type=float, default=None,
+                        help="kinks a few frames apart whose velocity changes cancel, this many times faster than "
+                             "the rod around them, are a measurement error: left out or split (default 4; 0: off)")
     parser.add_argument("--wall-tol", type=float, default=None,
                         help="largest end-cap gap to a wall for a wall collision, m; default 0.0025")
 
@@ -74,8 +81,8 @@ def fit_params(args: argparse.Namespace):
     """The FitParams of the parsed fit options (the defaults where not given)."""
     from tracker.fit import FitParams
 
-    changes = {k: getattr(args, k) for k in ("kink_cost", "omega_kink_cost", "noise_scale", "max_gap")
-               if getattr(args, k) is not None}
+    changes = {k: getattr(args, k) for k in ("kink_cost", "omega_kink_cost", "noise_scale", "max_gap",
+                                             "jump_ratio", "excursion_ratio") if getattr(args, k) is not None}
     return FitParams(solver=args.solver, **changes)
 
 
