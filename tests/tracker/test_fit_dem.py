@@ -163,7 +163,7 @@ def draws(drop, fitted, batches):
 
 def test_collision_scores_over_noise_draws(draws):
     """Measured over noise draws 0–3 (docs/trajectories.md): the target F1 ≥ 0.9 holds for particle and wall
-    collisions on every draw at 0.1 mm (particle 0.919–0.932, wall 0.928–0.944); mean particle F1 0.892 at
+    collisions on every draw at 0.1 mm (particle 0.919–0.939, wall 0.930–0.944); mean particle F1 0.892 at
     0.2 mm and 0.857 at 0.3 mm, wall 0.905 and 0.891; confusion ≤ 3.1 % on every draw (0.84–3.07 %; the issue asks
     ≤ 5 %)."""
     for cm in draws[1e-4]:
@@ -176,7 +176,7 @@ def test_collision_scores_over_noise_draws(draws):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 8 target not met at 0.2 mm on every noise draw: particle F1 "
-                   "0.872-0.912 (mean 0.892), wall 0.893-0.911 (docs/trajectories.md, Shortfalls)")
+                   "0.872-0.912 (mean 0.892), wall 0.896-0.911 (docs/trajectories.md, Shortfalls)")
 def test_collision_f1_target_on_every_draw_at_0_2_mm(draws):
     for cm in draws[2e-4]:
         assert cm.particle_f1 >= 0.9 and cm.wall_f1 >= 0.9
