@@ -71,6 +71,8 @@ FIT_KINDS = ("total", "trans", "rot")
 _KINDS = DOF_KINDS + PARTICLE_KINDS
 
 T_MIN = 0.2
+# measured tracks with fitted rows for this long or less (s) are left out of the analysis (`analyze_file`)
+MIN_TRACK_TIME = 0.1
 
 
 class AnalysisError(ValueError):
@@ -1204,7 +1206,7 @@ def measured_rodtypes(path, experiment: Experiment, particles: np.ndarray) -> di
 
 def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: float | None = None,
                  n_boot: int = 200, seed: int = 0, tracked_only: bool = False, bin_width: float = 0.5,
-                 merge_frames: float = 2.0) -> Analysis:
+                 merge_frames: float = 2.0, min_track_time: float = MIN_TRACK_TIME) -> Analysis:
     """Analyse one experiment file: measured data (``/fit``, ``/collisions``) or, with `truth`, the
     simulator's ``/truth/states`` and ``/truth/collisions``.
 
@@ -1226,6 +1228,12 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
         Collision-frequency bins, s.
     merge_frames : float
         Truth only: contacts of one particle with one partner closer than this many frames count once.
+    min_track_time : float
+        Measured data only: tracks with fitted rows for this long or less (s; rows / fps) are left out, with a
+        note. Such short tracks are mostly ghosts (a wrong stereo pair followed for a few frames) whose
+        straight fits can be fast: on the full simulated drop's detected rods 19 tracks of at most 10 rows, 0.12 %
+        of the rows, held a quarter of the late cooling's kinetic energy and doubled the thick rods' Haff time
+        (docs/analysis.md). 0: keep every track.
 
     Raises
     ------
@@ -1256,6 +1264,13 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
         if not store.has_group(path, "fit"):
             raise store.StoreError(f"{path}: has no /fit (run `rodtrack fit` first, or use --truth)")
         fit = store.read_table(path, "fit")
+        _check(isinstance(min_track_time, int | float) and math.isfinite(min_track_time) and min_track_time >= 0,
+               "min_track_time", "must be a finite number >= 0")
+        ids, n_rows = np.unique(fit["particle"], return_counts=True)
+        short = ids[n_rows / exp.fps <= min_track_time] if min_track_time > 0 else ids[:0]
+        if len(short):
+            gone = np.isin(fit["particle"], short)
+            fit = fit.select(~gone)
         types = measured_rodtypes(path, exp, fit["particle"])
         rt = np.array([types.get(int(p), 0) for p in fit["particle"]], dtype=np.int16)
         cols = dict(fit.columns)
@@ -1264,11 +1279,15 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
         events = store.read_table(path, "collisions") if store.has_group(path, "collisions") else None
         ana = analyze(exp, st, events, source="fit", spin_known=False, t_min=t_min, t_max=t_max, n_boot=n_boot,
                       seed=seed, bin_width=bin_width)
+        if len(short):
+            ana.notes.append(f"{len(short)} tracks seen for {min_track_time:g} s or less ({int(gone.sum())} rows) were "
+                             "left out (min_track_time)")
         n_untyped = len(set(fit["particle"].tolist()) - set(types))
         if n_untyped:
             ana.notes.append(f"{n_untyped} tracks without a rod type (neither /rods nor the colour tells it) "
                              "were left out")
-    ana.params.update({"file": str(path), "tracked_only": bool(tracked_only)})
+    ana.params.update({"file": str(path), "tracked_only": bool(tracked_only),
+                       "min_track_time": float(min_track_time) if not truth else 0.0})
     return ana
 
 

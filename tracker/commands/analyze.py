@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="bootstrap resamplings of the particles for the errors (0: fit covariance only)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     p.add_argument("--bin-width", type=float, default=0.5, metavar="S", help="time bins of the collision frequency, s")
+    p.add_argument("--min-track-time", type=float, default=0.1, metavar="S",
+                   help="leave out measured tracks with fitted rows for S seconds or less (mostly ghosts: wrong stereo "
+                        "pairs followed for a few frames); 0: keep all")
 
 
 def _summary_lines(summary: dict) -> list[str]:
@@ -58,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     if args.tracked_only and not args.truth:
         raise ValueError("--tracked-only applies to --truth only")
     ana = analyze_file(path, truth=args.truth, t_min=args.t_min, t_max=args.t_max, n_boot=args.bootstrap,
-                       seed=args.seed, tracked_only=args.tracked_only, bin_width=args.bin_width)
+                       seed=args.seed, tracked_only=args.tracked_only, bin_width=args.bin_width,
+                       min_track_time=args.min_track_time)
     summary = ana.to_dict()
     page = write_report(summary, args.report)
     if not args.quiet:

@@ -90,6 +90,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="bootstrap resamplings of the particles for the errors (0: fit covariance only)")
     g.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     g.add_argument("--bin-width", type=float, default=0.5, metavar="S", help="time bins of the collision frequency, s")
+    g.add_argument("--min-track-time", type=float, default=0.1, metavar="S",
+                   help="leave out measured tracks with fitted rows for S seconds or less (mostly ghosts); 0: keep all")
 
 
 def _image_size(text: str | None) -> tuple[int, int] | None:
@@ -137,7 +139,7 @@ def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "fit": fit_params(args),
         "collisions": collision_params(args),
         "analyze": AnalyzeOptions(t_min=args.t_min, t_max=args.t_max, bootstrap=args.bootstrap, seed=args.seed,
-                                  bin_width=args.bin_width),
+                                  bin_width=args.bin_width, min_track_time=args.min_track_time),
         "start": args.start,
         "only": args.only,
         "force": args.force,

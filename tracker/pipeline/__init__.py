@@ -32,6 +32,7 @@ on a file it created removes it again.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 import time
@@ -178,7 +179,8 @@ class TrackOptions:
 @dataclass(frozen=True)
 class AnalyzeOptions:
     """Options of the analysis stage (``rodtrack analyze``): the Haff fit window t_min … t_max (s after the
-    start of cooling), bootstrap resamplings, their seed, and the collision-frequency bin width (s).
+    start of cooling), bootstrap resamplings, their seed, the collision-frequency bin width (s), and the
+    shortest measured track kept (`tracker.analysis.analyze_file`'s min_track_time, s).
     """
 
     t_min: float = 0.2
@@ -186,10 +188,14 @@ class AnalyzeOptions:
     bootstrap: int = 200
     seed: int = 0
     bin_width: float = 0.5
+    min_track_time: float = 0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.bootstrap, int) or self.bootstrap < 0:
             raise PipelineError(f"--bootstrap: must be an integer >= 0, got {self.bootstrap!r}")
+        if not (isinstance(self.min_track_time, int | float) and math.isfinite(self.min_track_time)
+                and self.min_track_time >= 0):
+            raise PipelineError(f"--min-track-time: must be a finite number >= 0, got {self.min_track_time!r}")
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -703,7 +709,7 @@ def _stage_analyze(run: _Run, opts: AnalyzeOptions, report: Path) -> StageRun:
         return StageRun("analyze", "up to date", summary=str(report / "report.html"))
     t0 = time.perf_counter()
     ana = analyze_file(run.out, t_min=opts.t_min, t_max=opts.t_max, n_boot=opts.bootstrap, seed=opts.seed,
-                       bin_width=opts.bin_width)
+                       bin_width=opts.bin_width, min_track_time=opts.min_track_time)
     page = write_report(ana.to_dict(), report)
     seconds = time.perf_counter() - t0
     run.save("analyze", key, {"analysis.json": file_fingerprint(summary_file)}, inputs, seconds)
