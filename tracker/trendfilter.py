@@ -308,7 +308,9 @@ def _solve_fast(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int,
     if order == 1 and not np.all(m > 0):
         # exact reduction to the observed frames (`_collapse_missing`)
         obs, lw_eff, at = _collapse_missing(m, lw)
-        xo, _ = _solve_fast(np.ascontiguousarray(y[obs]), np.ascontiguousarray(m[obs]), lw_eff, 1)
+        # one observed frame: its value is the optimum (no edge left to solve on)
+        xo = y[obs] if len(obs) == 1 else _solve_fast(np.ascontiguousarray(y[obs]), np.ascontiguousarray(m[obs]),
+                                                      lw_eff, 1)[0]
         return _expand_missing(xo, obs, at, n), None
     if order in (1, 2):
         if warm is None:

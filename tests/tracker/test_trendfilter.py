@@ -596,3 +596,15 @@ def test_neighbouring_kink_rows_bending_against_each_other_are_two_knots():
     y[70:72] += [0.0, 40.0, -12.0]
     fit = tf.fit_trend(y, kink_cost=6.0, order=2, noise=1.0, min_significance=3.0)
     assert len(fit.knots) == 3 and np.all(np.abs(fit.knots - [69.0, 70.5, 72.0]) < 0.6)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_order_one_with_one_observed_frame_is_that_frame(k):
+    """All frames but one missing: the order-1 fit is the one observed value everywhere (objective 0), for a
+    vector as for a scalar (the collapse to the observed frames leaves a problem of one frame)."""
+    rng = np.random.default_rng(5)
+    y = np.cumsum(rng.normal(size=(40, k)), axis=0)
+    m = np.zeros(40)
+    m[17] = 1.0
+    x = tf.trend_filter(y, lam=1.0, mask=m, order=1)
+    np.testing.assert_allclose(x, np.repeat(y[17:18], 40, axis=0), rtol=1e-12)
