@@ -438,13 +438,16 @@ def _fit_clean(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, good: np.ndar
     p1, p2 = p1.copy(), p2.copy()
     p1[spike] = p2[spike] = np.nan
     out = []
-    # the parts between dropped frames, each from its first measured rod to its last
+    # the parts between dropped frames, each from its first measured rod to its last and split where the
+    # frames left out make a gap longer than max_gap
     edge = np.diff(np.r_[1, drop.astype(np.int8), 1])
-    for a, b in zip(np.flatnonzero(edge == -1), np.flatnonzero(edge == 1), strict=True):
-        rows = a + np.flatnonzero(good[a:b])
-        if len(rows) >= prm.min_frames:
-            a, b = rows[0], rows[-1] + 1
-            out += _fit_clean(frames[a:b], p1[a:b], p2[a:b], good[a:b], fps, prm, rounds - 1)
+    for a0, b0 in zip(np.flatnonzero(edge == -1), np.flatnonzero(edge == 1), strict=True):
+        if not good[a0:b0].any():
+            continue
+        for a, b in _pieces(frames[a0:b0], good[a0:b0], prm.max_gap):
+            a, b = a0 + a, a0 + b
+            if good[a:b].sum() >= prm.min_frames:
+                out += _fit_clean(frames[a:b], p1[a:b], p2[a:b], good[a:b], fps, prm, rounds - 1)
     return out
 
 

@@ -221,6 +221,25 @@ def test_a_spike_is_left_out_of_the_fit():
         assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
 
 
+def test_frames_left_out_next_to_a_gap_do_not_bridge_more_than_max_gap():
+    """A spike of two frames right after a 3-frame gap, found by the excursion test (`jump_ratio` 0): the
+    frames it leaves out join the gap, and a run of missing frames longer than `max_gap` splits the fit as
+    it does when the frames were missing from the start (no /fit rows in it, no kink, each side its velocity)."""
+    frames, p1, p2, vel = slow_rod(seed=1)
+    off = np.zeros((len(frames), 3))
+    off[70:72] = [0.0, 0.003, -0.0009]
+    keep = (frames < 67) | (frames >= 70)
+    a, b = (p1 + off)[keep], (p2 + off)[keep]
+    for max_gap in (3, 10):
+        f = fit_track(frames[keep], a, b, fps=FPS, params=FitParams(jump_ratio=0.0, max_gap=max_gap))
+        fin = np.all(np.isfinite(f.center), axis=1)
+        bridged = np.diff(np.flatnonzero(np.r_[True, f.observed | ~fin, True])) - 1
+        assert bridged.max() <= max_gap and len(f.kink_frames) == 0
+        assert np.max(np.linalg.norm(f.velocity[fin] - vel[fin], axis=1)) < 0.003
+    assert fin.all() and f.splits is None
+    np.testing.assert_array_equal(np.flatnonzero(~f.observed), np.arange(66, 72))
+
+
 def test_a_jump_splits_the_track():
     """From frame 80 on the track follows another rod 8 mm away (a wrong link without a gap): unchecked, the
     fit bridges the step by a ramp over 13 frames at 3 times the rod's speed with kinks at its ends (and one 40
