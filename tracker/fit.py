@@ -65,7 +65,9 @@ __all__ = [
 
 # a jump: a step between two measured frames longer than `jump_ratio` times the median step of the
 # _JUMP_WINDOW steps on either side and than _JUMP_NOISE noise levels (of the step); one that returns (the
-# positions after it within half a jump of those before) within _SPIKE_FRAMES frames is a spike
+# positions after it within half a jump of those before) within _SPIKE_FRAMES frames is a spike (its sides
+# across missing frames against the median step of one frame); tracks of fewer than 2 _JUMP_WINDOW + 2
+# measured frames are not tested
 _JUMP_WINDOW = 6
 _JUMP_NOISE = 8.0
 _SPIKE_FRAMES = 3
@@ -134,8 +136,10 @@ class FitParams:
         the rod's steps over the 6 frames on either side (and than 8 noise levels) is not motion: the track
         went on with another rod (a wrong link without a gap) or the reconstruction jumped. The track is split
         there as at a long gap; a jump that comes back within 3 frames (a spike: an end found wrong for a frame
-        or two) leaves those frames out of the fit instead. Unchecked, the fit bridges a jump by a ramp and
-        kinks at many times the rod's speed. 0: off.
+        or two) leaves those frames out of the fit instead (a side of a spike across missing frames is measured
+        against the rod's step of one frame: the error does not grow with the frames missing beside it).
+        Unchecked, the fit bridges a jump by a ramp and kinks at many times the rod's speed. Tracks with fewer
+        than 14 measured frames are not tested. 0: off.
     excursion_ratio : float
         After the fit: kinks less than `excursion_frames` apart whose velocity changes cancel (their sum is at
         most half the largest: the velocity returns to where it was), with the velocity between them more
@@ -404,7 +408,12 @@ def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) ->
     on = np.zeros(len(grid), bool)
     on[f - f[0]] = True
     sigma = noise_level(grid, mask=on, order=2)
-    big = np.flatnonzero((step > ratio * ref * dt) & (step > _JUMP_NOISE * math.sqrt(2 * np.sum(sigma ** 2))))
+    loud = step > _JUMP_NOISE * math.sqrt(2 * np.sum(sigma ** 2))
+    # a jump grows with the frames it spans (the rod moves on); the sides of a spike do not (the error does not
+    # grow with the frames missing beside it), so a step across missing frames is a side against the rod's
+    # step of one frame
+    jump = (step > ratio * ref * dt) & loud
+    big = np.flatnonzero((step > ratio * ref) & loud)
     starts = []
     i = 0
     while i < len(big):
@@ -412,7 +421,8 @@ def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) ->
         back = next((k for k in range(i + 1, len(big)) if f[big[k]] - f[a + 1] < _SPIKE_FRAMES
                      and np.linalg.norm(x[big[k] + 1] - x[a]) < 0.5 * step[a]), None)
         if back is None:
-            starts.append(rows[a + 1])
+            if jump[a]:
+                starts.append(rows[a + 1])
             i += 1
         else:
             spike[rows[a + 1: big[back] + 1]] = True

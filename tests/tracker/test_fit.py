@@ -221,6 +221,22 @@ def test_a_spike_is_left_out_of_the_fit():
         assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
 
 
+def test_a_spike_next_to_missing_frames_is_left_out():
+    """A spike beside missing frames: its step across them is no longer than the rod's steps over the frames
+    it spans, but the error does not grow with them, so it is a side of the spike (against the rod's step of
+    one frame). Taken for a lone jump instead, the track was split with the spike frames at a piece's end,
+    where they bent the fit (a kink, 0.1 m/s off on a rod at 23 mm/s)."""
+    frames, p1, p2, vel = slow_rod(seed=1)
+    for spike, missing in (([70], [68, 69]), ([70, 71], [72]), ([70], [69, 71])):
+        off = np.zeros((len(frames), 3))
+        off[spike] = [0.0, 0.003, -0.0009]
+        keep = ~np.isin(frames, missing)
+        f = fit_track(frames[keep], (p1 + off)[keep], (p2 + off)[keep], fps=FPS)
+        assert len(f.kink_frames) == 0 and f.splits is None, spike
+        assert set(np.flatnonzero(~f.observed)) == set(spike) | set(missing)
+        assert np.all(np.isfinite(f.center)) and np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
+
+
 def test_frames_left_out_next_to_a_gap_do_not_bridge_more_than_max_gap():
     """A spike of two frames right after a 3-frame gap, found by the excursion test (`jump_ratio` 0): the
     frames it leaves out join the gap, and a run of missing frames longer than `max_gap` splits the fit as
