@@ -212,8 +212,9 @@ class TrackFit:
         Every frame from the first to the last measured rod of the track.
     observed : (n,) bool ndarray
     center, velocity, axis, omega : (n, 3) float ndarray
-        m, m/s, unit vector, rad/s (world frame); NaN inside the gaps the fit was split at
-        (`FitParams.max_gap`).
+        m, m/s, unit vector, rad/s (world frame); NaN on the frames no fitted piece covers: gaps longer than
+        `FitParams.max_gap`, fragments too short for a fit after a jump (`FitParams.jump_ratio`), the frames
+        of an excursion that leaves the positions shifted (`FitParams.excursion_ratio`).
     kink_frames : (K,) float ndarray
         Sub-frame times of the centre kinks (camera frames).
     kink_dv : (K, 3) float ndarray
@@ -832,8 +833,8 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     Returns
     -------
     fit : Table
-        ``/fit`` rows for every frame of every track from its first measured rod to its last, except inside
-        the gaps it was split at (`FitParams.max_gap`), sorted by particle, frame.
+        ``/fit`` rows for every frame of every track from its first measured rod to its last, except on the
+        frames its fit has no piece for (`TrackFit.center`), sorted by particle, frame.
     collisions : Table
         ``/collisions``.
     """
