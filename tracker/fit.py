@@ -65,9 +65,9 @@ __all__ = [
 
 # a jump: a step between two measured frames longer than `jump_ratio` times the median step of the
 # _JUMP_WINDOW steps on either side and than _JUMP_NOISE noise levels (of the step); one that returns (the
-# positions after it within half a jump of those before) within _SPIKE_FRAMES frames is a spike (its sides
-# across missing frames against the median step of one frame); tracks of fewer than 2 _JUMP_WINDOW + 2
-# measured frames are not tested
+# positions after it within half a jump of those before, plus the median step for each frame missing in
+# between) within _SPIKE_FRAMES frames is a spike (its sides across missing frames against the median step of
+# one frame); tracks of fewer than 2 _JUMP_WINDOW + 2 measured frames are not tested
 _JUMP_WINDOW = 6
 _JUMP_NOISE = 8.0
 _SPIKE_FRAMES = 3
@@ -137,7 +137,8 @@ class FitParams:
         went on with another rod (a wrong link without a gap) or the reconstruction jumped. The track is split
         there as at a long gap; a jump that comes back within 3 frames (a spike: an end found wrong for a frame
         or two) leaves those frames out of the fit instead (a side of a spike across missing frames is measured
-        against the rod's step of one frame: the error does not grow with the frames missing beside it).
+        against the rod's step of one frame: the error does not grow with the frames missing beside it, while
+        the return allows for the rod's steps over them).
         Unchecked, the fit bridges a jump by a ramp and kinks at many times the rod's speed. Tracks with fewer
         than 14 measured frames are not tested. 0: off.
     excursion_ratio : float
@@ -419,8 +420,10 @@ def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) ->
     i = 0
     while i < len(big):
         a = big[i]
+        # back within half the jump, and the rod's steps over the frames missing in between
         back = next((k for k in range(i + 1, len(big)) if f[big[k]] - f[a + 1] < _SPIKE_FRAMES
-                     and np.linalg.norm(x[big[k] + 1] - x[a]) < 0.5 * step[a]), None)
+                     and np.linalg.norm(x[big[k] + 1] - x[a]) < 0.5 * step[a] + max(ref[a], ref[big[k]]) * (
+                         f[big[k] + 1] - f[a] - (big[k] + 1 - a))), None)
         if back is None:
             if jump[a]:
                 starts.append(rows[a + 1])

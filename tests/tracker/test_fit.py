@@ -224,10 +224,12 @@ def test_a_spike_is_left_out_of_the_fit():
 def test_a_spike_next_to_missing_frames_is_left_out():
     """A spike beside missing frames: its step across them is no longer than the rod's steps over the frames
     it spans, but the error does not grow with them, so it is a side of the spike (against the rod's step of
-    one frame). Taken for a lone jump instead, the track was split with the spike frames at a piece's end,
-    where they bent the fit (a kink, 0.1 m/s off on a rod at 23 mm/s)."""
+    one frame), and the rod's motion over them is allowed for in the return (8 missing frames: the rod moves
+    2.5 mm in the 11 frames from before the spike to after it, the spike is 3.1 mm). Taken for a lone jump
+    instead, the track was split with the spike frames at a piece's end, where they bent the fit (a kink,
+    0.1 m/s off on a rod at 23 mm/s; 0.03 m/s with the 8-frame gap)."""
     frames, p1, p2, vel = slow_rod(seed=1)
-    for spike, missing in (([70], [68, 69]), ([70, 71], [72]), ([70], [69, 71])):
+    for spike, missing in (([70], [68, 69]), ([70, 71], [72]), ([70], [69, 71]), ([70, 71], range(72, 80))):
         off = np.zeros((len(frames), 3))
         off[spike] = [0.0, 0.003, -0.0009]
         keep = ~np.isin(frames, missing)
