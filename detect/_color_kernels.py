@@ -338,6 +338,121 @@ def gather_components(ids, n, labels, min_area):
     return comp_label, start, xs, ys, comp_id, boxes
 
 
+@njit(cache=True, nogil=True)
+def _run_root(parent, i):
+    """Root of run i in `label_runs`' forest (path halving; a root is its component's first run)."""
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True, nogil=True)
+def label_runs(labels, active, min_area):
+    """8-connected components of the pixels whose class is `active` (any active classes together), with
+    their pixel lists, from the rows' runs: one pass over the frame lists each row's runs of active pixels,
+    a union-find joins the runs that touch a run of the row above (8-connected: their columns overlap or
+    meet diagonally), and the pixel lists are written from the runs. The same lists as
+    `label_components(labels, active, min_area, False)` and `gather_components` of OpenCV's labelling:
+    components numbered by their first pixel in raster order (a component's root is its first run, the
+    runs are listed in raster order), pixels in raster order, fewer than `min_area` pixels dropped.
+
+    Returns
+    -------
+    comp_label, start, xs, ys
+        As `label_components` (comp_label: the `labels` value of each component's last pixel).
+    boxes : (K, 4) int32
+        x0, y0, x1, y1: the component's pixel bounding box (inclusive).
+    """
+    h, w = labels.shape
+    cap = h * ((w + 1) // 2)
+    ry = np.empty(cap, np.int32)
+    r0 = np.empty(cap, np.int32)
+    r1 = np.empty(cap, np.int32)
+    parent = np.empty(cap, np.int64)
+    nr = 0
+    prev_a = 0
+    prev_b = 0
+    for y in range(h):
+        row = labels[y]
+        cur_a = nr
+        x = 0
+        while x < w:
+            if not active[row[x]]:
+                x += 1
+                continue
+            xa = x
+            x += 1
+            while x < w and active[row[x]]:
+                x += 1
+            ry[nr] = y
+            r0[nr] = xa
+            r1[nr] = x - 1
+            parent[nr] = nr
+            nr += 1
+        # join the row's runs to the runs above that they touch (columns within one of each other)
+        q = prev_a
+        for r in range(cur_a, nr):
+            while q < prev_b and r1[q] < r0[r] - 1:
+                q += 1
+            j = q
+            while j < prev_b and r0[j] <= r1[r] + 1:
+                a = _run_root(parent, r)
+                b = _run_root(parent, j)
+                if a < b:
+                    parent[b] = a
+                elif b < a:
+                    parent[a] = b
+                j += 1
+        prev_a = cur_a
+        prev_b = nr
+    # components in the order of their roots (first runs), their pixels and boxes
+    comp_of = np.empty(nr, np.int64)
+    count = np.zeros(nr, np.int64)
+    for r in range(nr):
+        p = _run_root(parent, r)
+        comp_of[r] = p
+        count[p] += r1[r] - r0[r] + 1
+    final = np.full(nr, -1, np.int64)
+    k = 0
+    for r in range(nr):
+        if comp_of[r] == r and count[r] >= min_area:
+            final[r] = k
+            k += 1
+    start = np.zeros(k + 1, np.int64)
+    for r in range(nr):
+        if final[r] >= 0:
+            start[final[r] + 1] = count[r]
+    for i in range(k):
+        start[i + 1] += start[i]
+    pos = start[:-1].copy()
+    xs = np.empty(start[k], np.int32)
+    ys = np.empty(start[k], np.int32)
+    comp_label = np.zeros(k, np.uint8)
+    boxes = np.empty((k, 4), np.int32)
+    for r in range(nr):
+        f = final[comp_of[r]]
+        if f < 0:
+            continue
+        p = pos[f]
+        y = ry[r]
+        if p == start[f]:
+            boxes[f, 0] = r0[r]
+            boxes[f, 1] = y
+            boxes[f, 2] = r1[r]
+        else:
+            boxes[f, 0] = min(boxes[f, 0], r0[r])
+            boxes[f, 2] = max(boxes[f, 2], r1[r])
+        boxes[f, 3] = y
+        for x in range(r0[r], r1[r] + 1):
+            xs[p] = x
+            ys[p] = y
+            p += 1
+        pos[f] = p
+        comp_label[f] = labels[y, r1[r]]
+    return comp_label, start, xs, ys, boxes
+
+
 #: Steps of the 5 × 5 chamfer distance (OpenCV's DIST_L2, mask 5): along a row or column, diagonal, knight's.
 CHAMFER = (1.0, 1.4, 2.1969)
 
@@ -389,9 +504,10 @@ def chamfer_distance(mask, out):
 
 
 @njit(cache=True, nogil=True)
-def class_ridge(labels, ids, start, xs, ys, comp_id, boxes, lbl, floor):
+def class_ridge(labels, start, xs, ys, boxes, lbl, floor):
     """The ridge values (`ridge_values`) of the distance transform of ``labels == lbl`` from the boxes of the
-    components (`gather_components`) that hold the class, without the class's frame-wide box.
+    components (`label_runs`) that hold the class, without the class's frame-wide box; a component's ridge
+    pixels are those of its own pixel list (its box may hold parts of others).
 
     A pixel of component C lies nearer (in the chamfer metric, which is at least the larger coordinate
     difference) to a pixel off the mask inside C's box grown by 1 px than to any pixel outside it (along a
@@ -429,7 +545,10 @@ def class_ridge(labels, ids, start, xs, ys, comp_id, boxes, lbl, floor):
                 m[y - ya, x - xa] = 1 if labels[y, x] == lbl else 0
         dt = np.empty(m.shape, np.float32)
         chamfer_distance(m, dt)
-        parts.append(ridge_values_of(dt, ids[ya:yb, xa:xb], comp_id[comp], floor))
+        own = np.zeros(m.shape, np.int32)
+        for i in range(start[comp], start[comp + 1]):
+            own[ys[i] - ya, xs[i] - xa] = 1
+        parts.append(ridge_values_of(dt, own, 1, floor))
     n = 0
     for q in parts:
         n += q.shape[0]

@@ -240,7 +240,6 @@ class ColorDetector:
         ncls = len(palette) + 1
         self._tracked = np.zeros(256, bool)
         self._tracked[[i + 1 for i in palette.tracked]] = True
-        self._tracked_u8 = self._tracked.astype(np.uint8)
         # colours that may hold thin and thick rods: a single rod may be up to 2.2 times the expected width
         self._multi = np.zeros(256)
         self._multi[[i + 1 for i, c in enumerate(palette.colors) if c.rodtype is None]] = 2.2
@@ -349,16 +348,12 @@ class ColorDetector:
         return widths
 
     def _components(self, labels: np.ndarray) -> tuple:
-        """8-connected components of the tracked classes with their pixel lists: OpenCV's labelling and
-        `_color_kernels.gather_components` (the same result as `_color_kernels.label_components(labels,
-        tracked, 8, False)`, several times faster). Returns comp_label, start, xs, ys, the (H, W) int32
-        component image of OpenCV, each component's number in it and its box (see `gather_components`).
+        """8-connected components of the tracked classes with their pixel lists, from the rows' runs
+        (`_color_kernels.label_runs`; the same result as `_color_kernels.label_components(labels, tracked, 8,
+        False)` and as OpenCV's labelling gathered by `gather_components`, 3-4 times faster than the
+        latter). Returns comp_label, start, xs, ys and each component's box.
         """
-        import cv2
-
-        mask = cv2.LUT(labels, self._tracked_u8)
-        n, ids = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
-        return (*_k.gather_components(ids, n, labels, 8), ids)
+        return _k.label_runs(labels, self._tracked, 8)
 
     def __call__(self, image: np.ndarray) -> Table:
         """Detect the rods of one frame; see `detect_rods`."""
@@ -507,8 +502,8 @@ def _ridge_width_components(labels: np.ndarray, lbl: int, pct: float, comps: tup
     (`_color_kernels.class_ridge`: much less area than the class's box in a frame of scattered rods); the
     same figure (the percentile does not depend on the order of the values).
     """
-    _, start, xs, ys, comp_id, boxes, ids = comps
-    ridge, count = _k.class_ridge(labels, ids, start, xs, ys, comp_id, boxes, lbl, MIN_WIDTH / 2)
+    _, start, xs, ys, boxes = comps
+    ridge, count = _k.class_ridge(labels, start, xs, ys, boxes, lbl, MIN_WIDTH / 2)
     if count < 40 and np.count_nonzero(labels == lbl) < 40:
         return None
     if len(ridge) < 10:

@@ -91,6 +91,15 @@ def test_label_components_matches_scipy(by_label):
     for g, r in zip(got, ref, strict=True):
         np.testing.assert_array_equal(g, r)
     assert len(got[1]) > 5  # the test has components to compare
+    if not by_label:
+        # the rows' runs (the detector's labelling) on random speckle: diagonal contacts everywhere
+        runs = K.label_runs(labels, active, 3)
+        for g, r in zip(runs[:4], ref, strict=True):
+            np.testing.assert_array_equal(g, r)
+        comp_label, start, xs, ys, boxes = runs
+        for k in range(len(comp_label)):
+            px, py = xs[start[k]:start[k + 1]], ys[start[k]:start[k + 1]]
+            assert tuple(boxes[k]) == (px.min(), py.min(), px.max(), py.max())
     # every listed pixel is active, and with by_label a component holds one label
     comp_label, start, xs, ys = got
     assert np.all(active[labels[ys, xs]])
@@ -421,6 +430,7 @@ def test_gather_components_of_opencv_labels_is_label_components(seed):
 
 def _check_gather(labels, active):
     mask = active[labels].astype(np.uint8)
+    runs = K.label_runs(labels, active, 8)
     for algo in (cv2.CCL_SAUF, cv2.CCL_SPAGHETTI):  # raster-ordered and block-ordered numbering
         n, ids = cv2.connectedComponentsWithAlgorithm(mask, 8, cv2.CV_32S, algo)
         got = K.gather_components(ids, n, labels, 8)
@@ -428,6 +438,10 @@ def _check_gather(labels, active):
         for g, o in zip(got[:4], old, strict=True):
             np.testing.assert_array_equal(g, o)
         for g, r in zip(got, R.gather_components(ids, n, labels, 8), strict=True):
+            np.testing.assert_array_equal(g, r)
+        # the rows' runs give the same lists and boxes (of the same dtypes)
+        for g, r in zip(runs, (*got[:4], got[5]), strict=True):
+            assert g.dtype == r.dtype
             np.testing.assert_array_equal(g, r)
         boxes = got[5]
         covered = int(((boxes[:, 2] - boxes[:, 0] + 1) * (boxes[:, 3] - boxes[:, 1] + 1)).sum())
@@ -468,7 +482,7 @@ def test_class_ridge_from_component_boxes_is_the_whole_masks(seed):
     comp_label, start, xs, ys, comp_id, boxes = K.gather_components(ids, n, labels, 8)
     seen = 0
     for lbl in (1, 2, 3):
-        got, count = K.class_ridge(labels, ids, start, xs, ys, comp_id, boxes, lbl, 1.5)
+        got, count = K.class_ridge(labels, start, xs, ys, boxes, lbl, 1.5)
         dt = np.empty(labels.shape, np.float32)
         K.chamfer_distance((labels == lbl).astype(np.uint8), dt)
         ref, ref_count = R.class_ridge(labels, ids, start, xs, ys, comp_id, lbl, 1.5, dt)
