@@ -504,10 +504,10 @@ def chamfer_distance(mask, out):
 
 
 @njit(cache=True, nogil=True)
-def class_ridge(labels, start, xs, ys, boxes, lbl, floor):
+def class_ridge(labels, start, xs, ys, lbl, floor):
     """The ridge values (`ridge_values`) of the distance transform of ``labels == lbl`` from the boxes of the
-    components (`label_runs`) that hold the class, without the class's frame-wide box; a component's ridge
-    pixels are those of its own pixel list (its box may hold parts of others).
+    class's pixels in each component (`label_runs`) that holds it, without the class's frame-wide box; a
+    component's ridge pixels are those of its own pixel list (the box may hold parts of others).
 
     A pixel of component C lies nearer (in the chamfer metric, which is at least the larger coordinate
     difference) to a pixel off the mask inside C's box grown by 1 px than to any pixel outside it (along a
@@ -529,16 +529,27 @@ def class_ridge(labels, start, xs, ys, boxes, lbl, floor):
     total = 0
     for comp in range(k):
         cnt = 0
+        # the box of the component's pixels of the class: the argument above holds for it too (along a row
+        # or column from a pixel of the class, the first pixel that is not of the class in the component is
+        # off the mask, and one past the box is of the component only if it is not of the class)
+        x0 = w
+        x1 = -1
+        y0 = h
+        y1 = -1
         for i in range(start[comp], start[comp + 1]):
             if labels[ys[i], xs[i]] == lbl:
                 cnt += 1
+                x0 = min(x0, xs[i])
+                x1 = max(x1, xs[i])
+                y0 = min(y0, ys[i])
+                y1 = max(y1, ys[i])
         total += cnt
         if cnt < 9:
             continue
-        ya = max(boxes[comp, 1] - 2, 0)
-        yb = min(boxes[comp, 3] + 3, h)
-        xa = max(boxes[comp, 0] - 2, 0)
-        xb = min(boxes[comp, 2] + 3, w)
+        ya = max(y0 - 2, 0)
+        yb = min(y1 + 3, h)
+        xa = max(x0 - 2, 0)
+        xb = min(x1 + 3, w)
         m = np.empty((yb - ya, xb - xa), np.uint8)
         for y in range(ya, yb):
             for x in range(xa, xb):
@@ -547,7 +558,8 @@ def class_ridge(labels, start, xs, ys, boxes, lbl, floor):
         chamfer_distance(m, dt)
         own = np.zeros(m.shape, np.int32)
         for i in range(start[comp], start[comp + 1]):
-            own[ys[i] - ya, xs[i] - xa] = 1
+            if ya <= ys[i] < yb and xa <= xs[i] < xb:
+                own[ys[i] - ya, xs[i] - xa] = 1
         parts.append(ridge_values_of(dt, own, 1, floor))
     n = 0
     for q in parts:
@@ -1117,6 +1129,41 @@ def _trim_tails(t, order, bs, be, w, own):
 
 
 @njit(cache=True, nogil=True)
+def _order_by(t, sel, lo, nbin):
+    """The indices of the selected points in the order of t, ties in index order: what
+    ``idx[np.argsort(t[idx], kind="mergesort")]`` gives for idx = np.nonzero(sel)[0] (a stable sort's order
+    is unique), by a counting sort into 1 px buckets from `lo` (t - lo in [0, nbin - 1)) and an insertion
+    sort (stable) of the few points in each bucket (a rod's width of them).
+    """
+    n = t.shape[0]
+    count = np.zeros(nbin + 1, np.int64)
+    m = 0
+    for i in range(n):
+        if sel[i]:
+            count[int(t[i] - lo) + 1] += 1
+            m += 1
+    for q in range(nbin):
+        count[q + 1] += count[q]
+    pos = count[:nbin].copy()
+    order = np.empty(m, np.int64)
+    for i in range(n):
+        if sel[i]:
+            b = int(t[i] - lo)
+            order[pos[b]] = i
+            pos[b] += 1
+    for q in range(nbin):
+        for k in range(count[q] + 1, count[q + 1]):
+            i = order[k]
+            ti = t[i]
+            j = k - 1
+            while j >= count[q] and t[order[j]] > ti:
+                order[j + 1] = order[j]
+                j -= 1
+            order[j + 1] = i
+    return order
+
+
+@njit(cache=True, nogil=True)
 def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len, min_area, min_len, max_seg,
                   max_extent, max_gap, out):
     """Decompose one foreground component (pixels of any class) into straight rods of tracked classes.
@@ -1261,8 +1308,7 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
             if _label_at(labels, cx + tq * ux, cy + tq * uy) != 0:
                 occ[q] = True
         # runs of the class's pixels along the line
-        idx = np.nonzero(own)[0]
-        order = idx[np.argsort(t[idx], kind="mergesort")]
+        order = _order_by(t, own, lo, nbin)
         best_n = 0
         bs = 0
         be = 0

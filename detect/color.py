@@ -502,8 +502,8 @@ def _ridge_width_components(labels: np.ndarray, lbl: int, pct: float, comps: tup
     (`_color_kernels.class_ridge`: much less area than the class's box in a frame of scattered rods); the
     same figure (the percentile does not depend on the order of the values).
     """
-    _, start, xs, ys, boxes = comps
-    ridge, count = _k.class_ridge(labels, start, xs, ys, boxes, lbl, MIN_WIDTH / 2)
+    _, start, xs, ys, _ = comps
+    ridge, count = _k.class_ridge(labels, start, xs, ys, lbl, MIN_WIDTH / 2)
     if count < 40 and np.count_nonzero(labels == lbl) < 40:
         return None
     if len(ridge) < 10:

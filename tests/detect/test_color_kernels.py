@@ -482,7 +482,7 @@ def test_class_ridge_from_component_boxes_is_the_whole_masks(seed):
     comp_label, start, xs, ys, comp_id, boxes = K.gather_components(ids, n, labels, 8)
     seen = 0
     for lbl in (1, 2, 3):
-        got, count = K.class_ridge(labels, start, xs, ys, boxes, lbl, 1.5)
+        got, count = K.class_ridge(labels, start, xs, ys, lbl, 1.5)
         dt = np.empty(labels.shape, np.float32)
         K.chamfer_distance((labels == lbl).astype(np.uint8), dt)
         ref, ref_count = R.class_ridge(labels, ids, start, xs, ys, comp_id, lbl, 1.5, dt)
@@ -741,3 +741,22 @@ def test_profile_widths_kernel_is_its_reference_on_every_branch():
     np.testing.assert_allclose(out, R.profile_widths(img, labels, rods, lab), atol=1e-9)
     assert abs(out[0] - 11.88) < 0.05 and abs(out[1] - 11.88) < 0.6
     assert np.all(out[2:] == 8.0)
+
+
+def test_order_by_is_a_stable_argsort():
+    """The run order of a band's pixels (counting sort into 1 px buckets, insertion sort in each) is the
+    stable mergesort's order, ties (pixels at one t) in index order, also with a single bucket."""
+    rng = np.random.default_rng(8)
+    for trial in range(20):
+        n = int(rng.integers(1, 400))
+        t = rng.uniform(-60, 60, n)
+        if trial % 2:
+            t = np.round(t * 2) / 2  # many ties
+        if trial == 3:
+            t[:] = 1.25
+        sel = rng.random(n) < 0.7
+        sel[0] = True
+        lo = t[sel].min()
+        nbin = int(t[sel].max() - lo) + 2
+        idx = np.nonzero(sel)[0]
+        np.testing.assert_array_equal(K._order_by(t, sel, lo, nbin), idx[np.argsort(t[idx], kind="mergesort")])
