@@ -373,11 +373,19 @@ def label_runs(labels, active, min_area):
     nr = 0
     prev_a = 0
     prev_b = 0
+    # background (class 0) is skipped 8 pixels at a time where the frame's bytes allow (aligned words)
+    flat = np.ascontiguousarray(labels).reshape(-1)
+    words = flat[:(flat.shape[0] // 8) * 8].view(np.uint64)
     for y in range(h):
         row = labels[y]
         cur_a = nr
         x = 0
+        p0 = y * w
         while x < w:
+            p = p0 + x
+            if (p & 7) == 0 and x + 8 <= w and words[p >> 3] == 0:
+                x += 8
+                continue
             if not active[row[x]]:
                 x += 1
                 continue

@@ -100,6 +100,12 @@ def test_label_components_matches_scipy(by_label):
         for k in range(len(comp_label)):
             px, py = xs[start[k]:start[k + 1]], ys[start[k]:start[k + 1]]
             assert tuple(boxes[k]) == (px.min(), py.min(), px.max(), py.max())
+        # rows that do not start on an 8-byte word (the background is skipped a word at a time), a strided view
+        wide = labels.copy()
+        wide[:, 70:] = 0  # whole background words
+        for odd in (wide[:, :77], wide[:, :77].copy()):
+            for g, r in zip(K.label_runs(odd, active, 3)[:4], R.label_components(odd, active, 3, False), strict=True):
+                np.testing.assert_array_equal(g, r)
     # every listed pixel is active, and with by_label a component holds one label
     comp_label, start, xs, ys = got
     assert np.all(active[labels[ys, xs]])
