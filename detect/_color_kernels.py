@@ -713,12 +713,26 @@ def _sweep(hist, row0, lo, hi, bands, total, cum, off, rmax, a, best, best_a, be
             cum[q - q0 + 1] = acc
         # the class's points all lie in bins q0 .. q1 - 1: windows clipped to them
         end = q1 - q0
-        for kw in range(nw):
-            ww = nb + wext[kw]
-            top = 0
-            for k in range(end):
-                top = max(top, cum[min(k + ww, end)] - cum[k])
-            wmax[kw, c] = top
+        if nw == 2:
+            # both windows in one pass (the anchors of COARSE_ANCHOR = 3); a window reaching past the last
+            # bin holds no more than the one that ends there
+            w1 = nb + wext[0]
+            w2 = nb + wext[1]
+            top1 = cum[min(w1, end)]
+            top2 = cum[min(w2, end)]
+            for k in range(1, max(end - min(w1, w2), 0) + 1):
+                ck = cum[k]
+                top1 = max(top1, cum[min(k + w1, end)] - ck)
+                top2 = max(top2, cum[min(k + w2, end)] - ck)
+            wmax[0, c] = top1
+            wmax[1, c] = top2
+        else:
+            for kw in range(nw):
+                ww = nb + wext[kw]
+                top = 0
+                for k in range(end):
+                    top = max(top, cum[min(k + ww, end)] - cum[k])
+                wmax[kw, c] = top
         # `inside` is a count: inside <= best exactly when inside <= floor(best), an integer comparison
         ibest = math.floor(best)
         for j in range(jlo, jhi + 1):
