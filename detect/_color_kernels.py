@@ -1285,12 +1285,13 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
             own = own[:n]
             t = t[:n]
             r = r[:n]
-        cand = np.zeros(n, np.bool_)
+        # the candidates: the points left (all of them after the first search) of a tracked class
+        cand = np.empty(n, np.bool_)
         m = 0
         for i in range(n):
-            if avail[i] and width_of_label[cls[i]] > 0:
-                cand[i] = True
-                m += 1
+            ci = avail[i] and width_of_label[cls[i]] > 0
+            cand[i] = ci
+            m += ci
         if m < min_area:
             break
         score, a, rho, slot = _best_line(x, y, cls, cand, cidx, bands)
@@ -1308,21 +1309,23 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
         cx, cy, ux, uy, vpar, vperp, cnt = _pca(x, y, own)
         if cnt < 2:
             break
+        # the band's pixels about the principal axis, and their extent along it
+        lo = 1e18
+        hi = -1e18
+        anyown = False
         for i in range(n):
             dx = x[i] - cx
             dy = y[i] - cy
             t[i] = dx * ux + dy * uy
             r[i] = -dx * uy + dy * ux
             own[i] = cand[i] and cls[i] == lbl and abs(r[i]) <= w / 2.0 + 0.5
-        if not np.any(own):
-            break
-        # occupancy of the centre line by any foreground (any class, tracked or not), 1 px bins
-        lo = 1e18
-        hi = -1e18
-        for i in range(n):
             if own[i]:
+                anyown = True
                 lo = min(lo, t[i])
                 hi = max(hi, t[i])
+        if not anyown:
+            break
+        # occupancy of the centre line by any foreground (any class, tracked or not), 1 px bins
         nbin = int(hi - lo) + 2
         occ = np.zeros(nbin, np.bool_)
         for q in range(nbin):
