@@ -56,15 +56,6 @@ def classify(image, lut, chan, bits, out):
             orow[x] = lut[tb[row[x, 0]] | tg[row[x, 1]] | tr[row[x, 2]]]
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _median_sorted(v, n):
-    """Median of the first n values of the sorted array v (the mean of the two middle ones for even n)."""
-    h = n // 2
-    if n % 2 == 1:
-        return float(v[h])
-    return (float(v[h - 1]) + float(v[h])) / 2.0
-
-
 @njit(cache=True, nogil=True)
 def wall_colour(image, lut, chan, bits, step, out):
     """The wall colour of `detect.color.estimate_wall`: the per-channel median of the background pixels
@@ -79,6 +70,8 @@ def wall_colour(image, lut, chan, bits, step, out):
     nx = (w - s0 + step - 1) // step if w > s0 else 0
     px = np.empty((ny * nx, 3), np.int64)
     grey = np.empty(ny * nx, np.int64)
+    # the medians of these integers from their histograms (the same values as from the sorted lists)
+    hist = np.zeros(766, np.int64)
     m = 0
     for y in range(s0, h, step):
         for x in range(s0, w, step):
@@ -89,21 +82,44 @@ def wall_colour(image, lut, chan, bits, step, out):
                 px[m, 0] = b
                 px[m, 1] = g
                 px[m, 2] = r
-                grey[m] = int(b) + int(g) + int(r)
+                v = int(b) + int(g) + int(r)
+                grey[m] = v
+                hist[v] += 1
                 m += 1
     if m < 50:
         return m
-    gs = np.sort(grey[:m])
-    med = _median_sorted(gs, m)
-    col = np.empty(m, np.int64)
+    med = _median_hist(hist, m)
     for c in range(3):
+        hist[:] = 0
         k = 0
         for i in range(m):
             if grey[i] >= med:
-                col[k] = px[i, c]
+                hist[px[i, c]] += 1
                 k += 1
-        out[c] = _median_sorted(np.sort(col[:k]), k)
+        out[c] = _median_hist(hist, k)
     return m
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _median_hist(hist, n):
+    """Median of n integers 0 .. len(hist) - 1 given by their counts `hist` (the mean of the two middle ones
+    for even n), as from the sorted list.
+    """
+    h = n // 2
+    # the values of rank h - 1 and h (0-based) in sorted order
+    lo = -1
+    hi = -1
+    acc = 0
+    for v in range(hist.shape[0]):
+        acc += hist[v]
+        if lo < 0 and acc >= h:
+            lo = v
+        if acc >= h + 1:
+            hi = v
+            break
+    if n % 2 == 1:
+        return float(hi)
+    return (float(lo) + float(hi)) / 2.0
 
 
 @njit(cache=True, nogil=True)
