@@ -225,12 +225,7 @@ def label_components(labels, active, min_area, by_label):
                 r = _find(parent, i)
                 ids[y, x] = r
                 count[r] += 1
-    final = np.full(nprov, -1, np.int64)
-    k = 0
-    for i in range(nprov):
-        if parent[i] == i and count[i] >= min_area:
-            final[i] = k
-            k += 1
+    final, k = _number_kept(parent[:nprov], count, min_area)
     start, pos, xs, ys, comp_label = _pixel_lists(final, count, k)
     for y in range(h):
         for x in range(w):
@@ -240,6 +235,20 @@ def label_components(labels, active, min_area, by_label):
                 if f >= 0:
                     _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
     return comp_label, start, xs, ys
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _number_kept(root, count, min_area):
+    """Number the components kept, in the order of their roots (root[i] == i: provisional id i is a root;
+    count[i]: its pixels, at least `min_area`): (final: each provisional id's component or -1, k).
+    """
+    final = np.full(len(root), -1, np.int64)
+    k = 0
+    for i in range(len(root)):
+        if root[i] == i and count[i] >= min_area:
+            final[i] = k
+            k += 1
+    return final, k
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -437,22 +446,8 @@ def label_runs(labels, active, min_area):
         p = _run_root(parent, r)
         comp_of[r] = p
         count[p] += r1[r] - r0[r] + 1
-    final = np.full(nr, -1, np.int64)
-    k = 0
-    for r in range(nr):
-        if comp_of[r] == r and count[r] >= min_area:
-            final[r] = k
-            k += 1
-    start = np.zeros(k + 1, np.int64)
-    for r in range(nr):
-        if final[r] >= 0:
-            start[final[r] + 1] = count[r]
-    for i in range(k):
-        start[i + 1] += start[i]
-    pos = start[:-1].copy()
-    xs = np.empty(start[k], np.int32)
-    ys = np.empty(start[k], np.int32)
-    comp_label = np.zeros(k, np.uint8)
+    final, k = _number_kept(comp_of, count, min_area)
+    start, pos, xs, ys, comp_label = _pixel_lists(final, count, k)
     boxes = np.empty((k, 4), np.int32)
     for r in range(nr):
         f = final[comp_of[r]]
