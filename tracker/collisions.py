@@ -323,7 +323,7 @@ class TrackData:
     noise : (3,) float ndarray
         Centre noise per axis, m.
     knots : (K,) float ndarray
-        Kink times of the fitted centre, and the middles of the gaps its fit was split at, frames (the kink
+        Kink times of the fitted centre, and the times its fit was split at (long gaps, jumps), frames (the kink
         tests' windows end at them).
     rodtype : int
         1-based rod type.

@@ -365,9 +365,7 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     if len(frames) and np.any(np.diff(frames) == 0):
         f = int(frames[np.flatnonzero(np.diff(frames) == 0)[0]])
         raise FitError(f"fit: a track has two rows in frame {f}")
-    with np.errstate(invalid="ignore"):
-        good = np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1) & (
-            np.linalg.norm(p2 - p1, axis=1) > 0)
+    good = _measured(p1, p2)
     if not good.any():
         return _unmeasured(frames)
     starts = np.zeros(0, np.int64)
@@ -387,6 +385,13 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     if not fits:
         return _unmeasured(frames)
     return fits[0] if len(fits) == 1 else _joined(fits)
+
+
+def _measured(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """Rows with a rod: both endpoints finite and apart (the others are missing frames)."""
+    with np.errstate(invalid="ignore"):
+        return np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1) & (
+            np.linalg.norm(p2 - p1, axis=1) > 0)
 
 
 def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
@@ -557,12 +562,10 @@ def _fit_piece(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, fps: float, p
     idx = frames - f0
     c = np.full((n, 3), np.nan)
     u = np.full((n, 3), np.nan)
-    cc = (p1 + p2) / 2
-    d = p2 - p1
-    ln = np.linalg.norm(d, axis=1)
-    good = np.all(np.isfinite(cc), axis=1) & np.isfinite(ln) & (ln > 0)
-    c[idx[good]] = cc[good]
-    u[idx[good]] = d[good] / ln[good, None]
+    good = _measured(p1, p2)
+    d = p2[good] - p1[good]
+    c[idx[good]] = (p1[good] + p2[good]) / 2
+    u[idx[good]] = d / np.linalg.norm(d, axis=1)[:, None]
     obs = np.all(np.isfinite(c), axis=1)
     # axis sign continuity along the track (u · u_prev > 0)
     prev = None
@@ -877,15 +880,8 @@ def track_data(results: Iterable[tuple[int, int, TrackFit]]) -> dict[int, TrackD
         Track id → `tracker.collisions.TrackData`.
     """
     return {int(p): TrackData(f.frames, f.center, f.axis, f.center_raw, f.noise,
-                              np.sort(np.r_[f.kink_frames, _gap_cuts(f)]), int(rt))
+                              np.sort(np.r_[f.kink_frames, () if f.splits is None else f.splits]), int(rt))
             for p, rt, f in results if f.center_raw is not None and np.all(np.isfinite(f.noise))}
-
-
-def _gap_cuts(f: TrackFit) -> np.ndarray:
-    """Where a track's fit was split (`TrackFit.splits`: long gaps, jumps), as cuts for the kink tests of
-    `tracker.collisions` (their windows must not reach across).
-    """
-    return np.zeros(0) if f.splits is None else f.splits
 
 
 def _warm_up(prm: FitParams) -> None:
@@ -908,7 +904,7 @@ def _concat_fit(results: Iterable[tuple[int, int, TrackFit]]) -> dict[str, np.nd
         "axis": np.concatenate([f.axis for _, _, f in results]),
         "omega": np.concatenate([f.omega for _, _, f in results]),
     }
-    # no rows inside the gaps a track was split at (`FitParams.max_gap`)
+    # no rows on the frames no fitted piece covers (`TrackFit.center`: long gaps, fragments, shifted excursions)
     keep = np.all(np.isfinite(cols["center"]), axis=1)
     return cols if keep.all() else {k: v[keep] for k, v in cols.items()}
 
