@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from reconstruct.camera import Camera, StereoRig
-from reconstruct.triangulate import fundamental_matrix, triangulate_ideal
+from reconstruct.triangulate import epipolar_distance, fundamental_matrix, triangulate_ideal
 
 __all__ = [
     "FrameMatch",
@@ -82,6 +82,15 @@ class MatchOptions:
         the two to be associated.
     prev_weight : float
         Joint mode: cost bonus per m of distance below `prev_gate`, px/m (1000 = 1 px per mm).
+    one_end : bool
+        Also match the rods left unmatched whose two views agree on one end only (one view shortened by an
+        occluding object or run on past the rod's end; `StereoMatcher._one_end`).
+    one_end_tolerance : float
+        One-end matches: largest |L/ℓ − 1| of the length from the agreeing end to the far end kept.
+    one_end_min : float
+        One-end matches: shortest reach of the other view's far end from the agreeing end, in ℓ.
+    one_end_cost : float
+        One-end matches: cost (px) added to each candidate, so that a rod matched on both ends is preferred.
     """
 
     gate_px: float = 6.0
@@ -91,9 +100,14 @@ class MatchOptions:
     tie_margin: float = 2.0
     prev_gate: float = 5e-3
     prev_weight: float = 1000.0
+    one_end: bool = True
+    one_end_tolerance: float = 0.1
+    one_end_min: float = 0.4
+    one_end_cost: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("gate_px", "no_match_cost", "length_weight", "tie_margin", "prev_gate", "prev_weight"):
+        for name in ("gate_px", "no_match_cost", "length_weight", "tie_margin", "prev_gate", "prev_weight",
+                     "one_end_tolerance", "one_end_min", "one_end_cost"):
             v = getattr(self, name)
             try:
                 ok = np.isfinite(float(v)) and float(v) >= 0 and (name not in ("gate_px", "prev_gate") or v > 0)
@@ -110,6 +124,9 @@ class MatchOptions:
         if not (0 <= lo < 1 < hi and np.isfinite(hi)):
             raise MatchError(f"match options: length_range must satisfy 0 <= low < 1 < high, got {self.length_range!r}")
         object.__setattr__(self, "length_range", (lo, hi))
+        if not isinstance(self.one_end, bool | np.bool_):
+            raise MatchError(f"match options: one_end must be True or False, got {self.one_end!r}")
+        object.__setattr__(self, "one_end", bool(self.one_end))
 
 
 @dataclass
@@ -130,6 +147,8 @@ class FrameMatch:
         Row of each rod in the camera-1 and camera-2 detections given to the matcher, -1 = not seen.
     swapped : (M,) bool ndarray
         Whether camera 2's endpoints pair in swapped order (x2, y2 of camera 2 with p1).
+    one_end : (M,) bool ndarray
+        Matched on one end (`MatchOptions.one_end`): one view's far endpoint is not on the 3D rod's end.
     """
 
     color: np.ndarray
@@ -139,6 +158,11 @@ class FrameMatch:
     reproj_err: np.ndarray
     det: np.ndarray
     swapped: np.ndarray
+    one_end: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.one_end is None:
+            self.one_end = np.zeros(len(self.color), dtype=bool)
 
     def __len__(self) -> int:
         return len(self.color)
@@ -319,7 +343,126 @@ class StereoMatcher:
             best[pinv[order][first]] = order[first]
         ei, ej = ii[pairs], jj[pairs]
         chosen = self._assign(ei, ej, best, cost, hi, hj, hp, pinv, X, col1, n1, n2, prev, joint)
-        return self._build(chosen, hi, hj, hs, X, col1, col2, px1, px2, width1, width2, n1, n2)
+        one = np.zeros(len(hi), dtype=bool)
+        if opt.one_end:
+            chosen, hi, hj, hs, X, one = self._one_end(chosen, hi, hj, hs, X, col1, col2, und1, und2, ok1, ok2)
+        return self._build(chosen, hi, hj, hs, X, one, col1, col2, px1, px2, width1, width2, n1, n2)
+
+    def _one_end(self, chosen, hi, hj, hs, X, col1, col2, und1, und2, ok1, ok2):
+        """The one-end pass (`MatchOptions.one_end`): rods left unmatched whose two views agree on one end only
+        are matched (one Hungarian assignment with the no-match option), and matched rods whose length is off
+        by more than `MatchOptions.one_end_tolerance` take their one-end reconstruction when it fits ℓ (a view
+        shortened along the epipolar direction passes the two-end gate with a wrong end). Returns `chosen`,
+        `hi`, `hj`, `hs`, `X` with the new hypotheses appended and the repaired ones replaced, and which
+        hypotheses are one-end ones.
+        """
+        X = X.copy()
+        hs = hs.astype(bool)
+        one = np.zeros(len(hi), dtype=bool)
+        # matched rods of the wrong length
+        ell = self.color_lengths[col1[hi[chosen]]]
+        L = np.linalg.norm(X[chosen, 1] - X[chosen, 0], axis=1)
+        with np.errstate(invalid="ignore"):
+            off = np.nanmin(np.abs(L[:, None] / ell - 1.0), axis=1) > self.options.one_end_tolerance
+        if off.any():
+            k = chosen[off]
+            ci, cj, cs, cX, cost = self._one_end_candidates(hi[k], hj[k], col1, und1, und2)
+            if len(ci):
+                pick = _best_per_pair(ci, cj, cost)
+                row = {(a, b): h for a, b, h in zip(hi[k], hj[k], k, strict=True)}
+                h = np.array([row[(a, b)] for a, b in zip(ci[pick], cj[pick], strict=True)], dtype=np.int64)
+                X[h], hs[h], one[h] = cX[pick], cs[pick], True
+        # rods left unmatched
+        left1 = ok1.copy()
+        left1[hi[chosen]] = False
+        left2 = ok2.copy()
+        left2[hj[chosen]] = False
+        r1, r2 = np.flatnonzero(left1), np.flatnonzero(left2)
+        a, b = np.nonzero(col1[r1][:, None] == col2[r2][None, :])
+        ci, cj, cs, cX, cost = self._one_end_candidates(r1[a], r2[b], col1, und1, und2)
+        if len(ci):
+            cand = _best_per_pair(ci, cj, cost)
+            pick = cand[self._lsa(np.arange(len(cand)), ci[cand], cj[cand], np.arange(len(cand)), cost[cand])]
+            chosen = np.concatenate([chosen, len(hi) + np.arange(len(pick))])
+            hi, hj = np.concatenate([hi, ci[pick]]), np.concatenate([hj, cj[pick]])
+            hs, X = np.concatenate([hs, cs[pick]]), np.concatenate([X, cX[pick]])
+            one = np.concatenate([one, np.ones(len(pick), dtype=bool)])
+        return chosen, hi, hj, hs, X, one
+
+    def _one_end_candidates(self, i: np.ndarray, j: np.ndarray, col1: np.ndarray, und1: np.ndarray,
+                            und2: np.ndarray) -> tuple[np.ndarray, ...]:
+        """One-end reconstructions of the candidate pairs (i, j) (rows of camera 1 and camera 2, same colour).
+
+        Returns
+        -------
+        i, j : (m,) int ndarray
+            The pair of each candidate that passed (a pair may have up to four: anchors × far ends).
+        swapped : (m,) bool ndarray
+            Camera 2's endpoint pairing (as in `FrameMatch`).
+        X : (m, 2, 3) float ndarray
+            Endpoints, the first one at camera 1's first endpoint, m.
+        cost : (m,) float ndarray
+            px.
+
+        Notes
+        -----
+        A candidate is a pair and one endpoint of each (the *anchor*) within the epipolar gate; the anchor is
+        triangulated. Each view's rod line back-projects to a plane; the far endpoint of one view, intersected
+        (as a ray) with the other view's plane, is that view's far end in 3D. The far end kept is the one whose
+        length from the anchor is within `MatchOptions.one_end_tolerance` of a rod type of the colour (the
+        closer of the two), provided both far ends lie on the same side of the anchor and the other view's is
+        at least `MatchOptions.one_end_min` ℓ away (a stub fixes no direction). The far ray must meet the plane
+        at more than 10° (a rod near an epipolar plane fixes no far end; such rods pass the two-end gate
+        anyway). A candidate costs the anchor's reprojection error (both views, px) plus
+        ``length_weight · |L/ℓ − 1| + one_end_cost``.
+        """
+        opt = self.options
+        none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool), np.zeros((0, 2, 3)),
+                np.zeros(0))
+        if len(i) == 0:
+            return none
+        ea = np.tile([0, 0, 1, 1], len(i))
+        eb = np.tile([0, 1, 0, 1], len(i))
+        i, j = np.repeat(i, 4), np.repeat(j, 4)
+        x1a, x1f = und1[i, ea], und1[i, 1 - ea]
+        x2a, x2f = und2[j, eb], und2[j, 1 - eb]
+        keep = epipolar_distance(self.F, x1a, x2a) <= opt.gate_px
+        if not keep.any():
+            return none
+        i, j, ea, eb, x1a, x1f, x2a, x2f = (v[keep] for v in (i, j, ea, eb, x1a, x1f, x2a, x2f))
+        A, res = triangulate_ideal(self.P[0], self.P[1], x1a, x2a)
+        anchor_err = np.sqrt((res ** 2).sum(axis=(1, 2)))
+        h = lambda x: np.concatenate([x, np.ones((len(x), 1))], axis=1)  # noqa: E731
+        planes = [np.cross(h(x1a), h(x1f)) @ self.P[0], np.cross(h(x2a), h(x2f)) @ self.P[1]]  # (m, 4) each
+        far, sin = [], []
+        for c, xf in ((0, x1f), (1, x2f)):
+            M, m4 = self.P[c][:, :3], self.P[c][:, 3]
+            centre = -np.linalg.solve(M, m4)
+            ray = np.linalg.solve(M, h(xf).T).T  # (m, 3)
+            n, d0 = planes[1 - c][:, :3], planes[1 - c][:, 3]
+            nr = np.einsum("mk,mk->m", n, ray)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                far.append(centre - ((n @ centre + d0) / nr)[:, None] * ray)
+                sin.append(np.abs(nr) / (np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1)))
+        d = [f - A for f in far]
+        L = np.stack([np.linalg.norm(x, axis=1) for x in d], axis=1)  # (m, 2 views)
+        ell = self.color_lengths[col1[i]]  # (m, types), NaN = padding
+        with np.errstate(invalid="ignore"):
+            rel = np.nanmin(np.abs(L[:, :, None] / ell[:, None, :] - 1.0), axis=2)  # (m, 2)
+            reach = np.nanmax(L[:, :, None] / ell[:, None, :], axis=2)
+        good = np.argmin(np.where(np.isfinite(rel), rel, np.inf), axis=1)
+        rows = np.arange(len(i))
+        Xf = np.where((good == 0)[:, None], far[0], far[1])
+        depth = np.stack([p @ self.P[c][2, :3] + self.P[c][2, 3] for c in (0, 1) for p in (A, Xf)], axis=1)
+        with np.errstate(invalid="ignore"):
+            ok = ((rel[rows, good] <= opt.one_end_tolerance) & (reach[rows, 1 - good] >= opt.one_end_min)
+                  & (np.einsum("mk,mk->m", d[0], d[1]) > 0) & (np.minimum(sin[0], sin[1]) > _SIN_10)
+                  & np.all(depth > 0, axis=1) & np.isfinite(anchor_err))
+        if not ok.any():
+            return none
+        X = np.where((ea == 0)[:, None, None], np.stack([A, Xf], axis=1), np.stack([Xf, A], axis=1))
+        cost = anchor_err + opt.length_weight * rel[rows, good] + opt.one_end_cost
+        return i[ok], j[ok], (ea != eb)[ok], X[ok], cost[ok]
 
     # ---- assignment ---------------------------------------------------------------------------------
     def _assign(self, ei, ej, best, cost, hi, hj, hp, pinv, X, col1, n1, n2, prev, joint) -> np.ndarray:
@@ -403,7 +546,7 @@ class StereoMatcher:
                                     prev_gate=opt.prev_gate, prev_weight=opt.prev_weight)]
 
     # ---- output -------------------------------------------------------------------------------------
-    def _build(self, chosen, hi, hj, hs, X, col1, col2, px1, px2, width1, width2, n1, n2) -> FrameMatch:
+    def _build(self, chosen, hi, hj, hs, X, one, col1, col2, px1, px2, width1, width2, n1, n2) -> FrameMatch:
         ci, cj = hi[chosen], hj[chosen]
         m = len(chosen)
         used1 = np.zeros(n1, dtype=bool)
@@ -436,9 +579,10 @@ class StereoMatcher:
         ]).astype(np.int64)
         reproj = np.concatenate([err, np.full(len(r1) + len(r2), np.nan)])
         swapped = np.concatenate([sw, np.zeros(len(r1) + len(r2), dtype=bool)])
+        one_end = np.concatenate([one[chosen], np.zeros(len(r1) + len(r2), dtype=bool)])
         order = np.lexsort((det[:, 1], det[:, 0], det[:, 0] < 0, color))
         return FrameMatch(color[order], rodtype[order], p1[order], p2[order], reproj[order], det[order],
-                          swapped[order])
+                          swapped[order], one_end[order])
 
     def _types(self, color: np.ndarray, X: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
         """Rod type of matched rods: the colour's single type, else by apparent width (class Notes)."""
@@ -462,6 +606,18 @@ class StereoMatcher:
         known = np.isfinite(score[np.arange(len(todo)), k])
         t[todo] = np.where(known, cand[np.arange(len(todo)), k], 0)
         return t
+
+
+_SIN_10 = float(np.sin(np.radians(10.0)))  # one-end matches: least angle of a far ray to the other view's plane
+
+
+def _best_per_pair(i: np.ndarray, j: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """Index of the cheapest candidate of each (i, j) pair."""
+    key = i * (int(j.max()) + 1) + j
+    order = np.lexsort((cost, key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    return order[first]
 
 
 def _hypotheses_numpy(ii: np.ndarray, jj: np.ndarray, und1: np.ndarray, und2: np.ndarray, F: np.ndarray,
@@ -822,7 +978,8 @@ def reconstruct_experiment(path: Any, rig: StereoRig, *, cams: list[str] | None 
     tracker.store.Table
         The ``/rods`` table written: frame, particle (-1), color, rodtype, p1, p2 (N, 3) m, reproj_err px,
         det (N, 2) rows in ``/detections/<cam>`` (-1 = not seen). Single-view rods have p1 = p2 = NaN and
-        reproj_err = NaN.
+        reproj_err = NaN. Attrs: stage, cameras, joint, options, n_matched, n_single_view, n_one_end (rods
+        matched on one end, `MatchOptions.one_end`), n_frames, elapsed_s.
 
     Raises
     ------
@@ -892,6 +1049,7 @@ def reconstruct_experiment(path: Any, rig: StereoRig, *, cams: list[str] | None 
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.__dict__.items()},
         "n_matched": int(np.all(table["det"] >= 0, axis=1).sum()) if len(table) else 0,
         "n_single_view": int(np.any(table["det"] < 0, axis=1).sum()) if len(table) else 0,
+        "n_one_end": int(sum(int(fm.one_end.sum()) for _, fm in results)),
         "n_frames": len(frames), "elapsed_s": round(time.perf_counter() - t0, 3),
     })
     store.write_calibration(path, sel.to_store_dict(), attrs=dict(calibration_attrs or {}), force=force)

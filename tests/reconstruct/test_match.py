@@ -310,6 +310,51 @@ def test_joint_assignment_is_exact():
     assert paths == {False, True}  # both the relaxation's certificate and the integer programme were used
 
 
+def test_rods_shortened_in_one_view_are_matched_on_one_end():
+    """A third of the rods shortened in camera 2 by 20–50 % at one end (an occluding rod over it), a sixth run
+    on by 20 % in camera 1 (a touching rod of a similar colour): the two-end gate leaves them unmatched; the
+    one-end pass matches them to the right partner, with both true endpoints (the far end from the whole
+    view; matched rods of the wrong length repaired), and the rods seen whole keep their two-end matches."""
+    rig = truth_rig()
+    exp = mixture()
+    rng = np.random.default_rng(15)
+    p1, p2, col = scene(rig, rng, per_color=10)
+    n = len(col)
+    short = np.arange(n) % 3 == 0
+    long_ = np.arange(n) % 6 == 1
+    f = rng.uniform(0.2, 0.5, n)[:, None]
+    end = rng.random(n) < 0.5  # which end is hidden
+    s1 = np.where((short & end)[:, None], p1 + f * (p2 - p1), p1)
+    s2 = np.where((short & ~end)[:, None], p2 + f * (p1 - p2), p2)
+    l2 = np.where(long_[:, None], p2 + 0.2 * (p2 - p1), p2)
+    (d1, o1), _ = frame_detections(rng, rig, p1, l2, col, noise=0.3)
+    _, (d2, o2) = frame_detections(rng, rig, s1, s2, col, noise=0.3)
+    plain = match_frame(d1, d2, rig, exp, options=MatchOptions(one_end=False))
+    fm = match_frame(d1, d2, rig, exp)
+    changed = short | long_
+    for m in (plain, fm):
+        assert np.all(o1[m.det[m.matched, 0]] == o2[m.det[m.matched, 1]])  # no wrong partner either way
+    _, ge_plain, _ = score(plain, o1, o2, p1, p2)
+    assert ge_plain <= n - 0.6 * changed.sum()  # most changed rods: unmatched or with a wrong end
+    g, ge, e = score(fm, o1, o2, p1, p2)
+    # 3 rods keep a short end: they lie near an epipolar plane (both endpoint pairings within the gate), where
+    # the other view's plane fixes no far end
+    assert g == n and ge >= n - 3
+    assert np.median(e) <= 0.08e-3 and np.quantile(e, 0.9) <= 0.15e-3  # measured 0.048 / 0.083 mm
+    # p1 is the end at camera 1's first endpoint (where camera 1 saw the rod whole)
+    m = fm.matched
+    whole1 = ~long_[o1[fm.det[m, 0]]]
+    a = rig["cam1"].project(fm.p1[m][whole1])
+    b = np.stack([d1["x1"], d1["y1"]], 1)[fm.det[m, 0][whole1]]
+    assert np.median(np.linalg.norm(a - b, axis=1)) < 1.0
+    # the rods seen whole are matched as before
+    whole = ~changed[o1[plain.det[plain.matched, 0]]]
+    assert np.allclose(np.sort(plain.p1[plain.matched][whole], axis=0),
+                       np.sort(fm.p1[m][~changed[o1[fm.det[m, 0]]]], axis=0))
+    with pytest.raises(ValueError, match="one_end"):
+        MatchOptions(one_end="yes")
+
+
 def test_validation_errors():
     rig = make_rig()
     exp = mixture()

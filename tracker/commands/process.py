@@ -70,6 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="epipolar gate per endpoint (Sampson distance, ideal px)")
     g.add_argument("--no-match-cost", type=float, default=40.0, metavar="PX",
                    help="cost of leaving a pair of rods unmatched (px of summed reprojection error)")
+    g.add_argument("--two-ends-only", action="store_true",
+                   help="match only rods whose two views agree on both ends (no one-end pass for a view "
+                        "shortened by an occluding rod)")
     g.add_argument("--image-size", default=None, metavar="WxH",
                    help="image size for calibration formats that do not store it (default 1280x960)")
     g = p.add_argument_group("track (rodtrack track)")
@@ -133,7 +136,8 @@ def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
                                 min_length=args.min_rod_length, max_length=args.max_length, tips=args.tips,
                                 frame_range=frame_range(args.frame_range)),
         "reconstruct": ReconstructOptions(world=args.world, cams=cams, joint=args.joint, gate=args.gate,
-                                          no_match_cost=args.no_match_cost, image_size=_image_size(args.image_size)),
+                                          no_match_cost=args.no_match_cost, one_end=not args.two_ends_only,
+                                          image_size=_image_size(args.image_size)),
         "track": TrackOptions(memory=args.memory, max_speed=max_speed(args), min_length=args.min_length,
                               correct_pairings=args.correct_pairings, single_view=args.single_view),
         "fit": fit_params(args),

@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="epipolar gate per endpoint (Sampson distance, ideal px)")
     p.add_argument("--no-match-cost", type=float, default=40.0, metavar="PX",
                    help="cost of leaving a pair of rods unmatched (px of summed reprojection error)")
+    p.add_argument("--two-ends-only", action="store_true",
+                   help="match only rods whose two views agree on both ends (no one-end pass for a view "
+                        "shortened by an occluding rod)")
     p.add_argument("--image-size", default=None, metavar="WxH",
                    help="image size for calibration formats that do not store it (default 1280x960)")
 
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--cams: expected two camera names separated by a comma, got {args.cams!r}")
     world = str(existing_file(args.world, "world transform")) if args.world else None
     rig = load_calibration(calib, world=world, size=_size(args.image_size))
-    options = MatchOptions(gate_px=args.gate, no_match_cost=args.no_match_cost)
+    options = MatchOptions(gate_px=args.gate, no_match_cost=args.no_match_cost, one_end=not args.two_ends_only)
     attrs = {"source": str(calib), "world": world or "", "units": "m"}
     rods = reconstruct_experiment(exp, rig, cams=cams, joint=args.joint, options=options, workers=args.workers,
                                   scheduler=args.scheduler, force=args.force, quiet=args.quiet,
@@ -67,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         a = rods.attrs
         err = rods["reproj_err"][np.isfinite(rods["reproj_err"])]
         med = f"{np.median(err):.2f} px" if len(err) else "n/a"
-        print(f"rodtrack reconstruct: {exp}: {a['n_frames']} frames, {a['n_matched']} rods in 3D, "
+        print(f"rodtrack reconstruct: {exp}: {a['n_frames']} frames, {a['n_matched']} rods in 3D "
+              f"({a['n_one_end']} matched on one end), "
               f"{a['n_single_view']} seen by one camera only; median reprojection error {med} "
               f"({', '.join(a['cameras'])}{', joint' if args.joint else ''}; {a['elapsed_s']:.1f} s)")
     return 0

@@ -138,6 +138,8 @@ class ReconstructOptions:
         Epipolar gate per endpoint, ideal px.
     no_match_cost : float
         Cost of leaving a pair of rods unmatched, px.
+    one_end : bool
+        Also match rods whose two views agree on one end only (`reconstruct.match.MatchOptions.one_end`).
     image_size : (int, int), optional
         Image size for calibration formats that do not store it.
     """
@@ -147,6 +149,7 @@ class ReconstructOptions:
     joint: bool = False
     gate: float = 6.0
     no_match_cost: float = 40.0
+    one_end: bool = True
     image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
@@ -576,7 +579,7 @@ def _stage_reconstruct(run: _Run, opts: ReconstructOptions) -> StageRun:
     if missing:
         raise PipelineError(f"{run.out}: has no /{missing[0]}; run the detect stage first")
     params = {"cams": list(inp.cams), "joint": opts.joint, "gate": opts.gate, "no_match_cost": opts.no_match_cost,
-              "image_size": opts.image_size}
+              "one_end": opts.one_end, "image_size": opts.image_size}
     inputs = {**dets, "calib": file_fingerprint(inp.calib), "world": file_fingerprint(opts.world),
               "config": run.config}
     key = digest({"stage": "reconstruct", "version": __version__, "params": params, "inputs": inputs})
@@ -595,7 +598,8 @@ def _stage_reconstruct(run: _Run, opts: ReconstructOptions) -> StageRun:
     t0 = time.perf_counter()
     attrs = {"source": str(inp.calib), "world": opts.world or "", "units": "m"}
     rods = reconstruct_experiment(run.out, inp.rig, cams=list(inp.cams), joint=opts.joint,
-                                  options=MatchOptions(gate_px=opts.gate, no_match_cost=opts.no_match_cost),
+                                  options=MatchOptions(gate_px=opts.gate, no_match_cost=opts.no_match_cost,
+                                                       one_end=opts.one_end),
                                   workers=run.workers, scheduler=run.address, force=run.force, quiet=run.quiet,
                                   calibration_attrs=attrs)
     seconds = time.perf_counter() - t0
@@ -605,7 +609,8 @@ def _stage_reconstruct(run: _Run, opts: ReconstructOptions) -> StageRun:
     err = err[np.isfinite(err)]
     med = f"{np.median(err):.2f} px" if len(err) else "n/a"
     return StageRun("reconstruct", "ran", seconds,
-                    f"{a['n_frames']} frames, {a['n_matched']} rods in 3D, {a['n_single_view']} seen by one camera "
+                    f"{a['n_frames']} frames, {a['n_matched']} rods in 3D ({a.get('n_one_end', 0)} on one end), "
+                    f"{a['n_single_view']} seen by one camera "
                     f"only, median reprojection error {med} -> /rods")
 
 
