@@ -418,8 +418,18 @@ def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) ->
     loud = step > _JUMP_NOISE * math.sqrt(2 * np.sum(sigma ** 2))
     # a jump grows with the frames it spans (the rod moves on); the sides of a spike do not (the error does not
     # grow with the frames missing beside it), so a step across missing frames is a side against the rod's
-    # step of one frame
-    jump = (step > ratio * ref * dt) & loud
+    # step of one frame. For the frames missing beyond the first the rod moves on at most at its chord speed
+    # over the _JUMP_WINDOW rows on either side (the faster side: a collision may speed it up), which the
+    # noise does not inflate: a slow rod's median step of one frame is mostly noise, and times the frames of a
+    # long gap it would excuse a link to another rod far away
+    chord = np.full((2, len(step)), np.nan)
+    at = np.arange(len(step))
+    for side, (u, v) in enumerate(((np.maximum(at - w, 0), at), (at + 1, np.minimum(at + 1 + w, len(f) - 1)))):
+        on_side = v - u >= 2
+        chord[side, on_side] = (np.linalg.norm(x[v[on_side]] - x[u[on_side]], axis=1)
+                                / (f[v[on_side]] - f[u[on_side]]))
+    onward = np.fmin(ref, np.fmax(chord[0], chord[1]))  # ref where neither side has a chord
+    jump = (step > ratio * (ref + onward * (dt - 1))) & loud
     big = np.flatnonzero((step > ratio * ref) & loud)
     starts = []
     i = 0

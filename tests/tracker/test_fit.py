@@ -289,6 +289,29 @@ def test_a_fast_end_is_cut_off():
     assert np.max(np.linalg.norm(f.velocity - vel[: len(f.frames)], axis=1)) < 0.003
 
 
+def test_a_far_link_across_a_gap_is_cut_off_on_a_slow_noisy_rod():
+    """After 10 missing frames the track's last row is another rod 35 mm away (a wrong link across the gap). The
+    rod moves 0.23 mm a frame under 0.4 mm of noise, so its median step of one frame (0.5 mm, mostly noise)
+    times the 11 frames the step spans (46 mm) would excuse the link; the rod's chord speed over the rows
+    beside it does not, so the far row starts a piece of its own, too short for a fit, and gets no row
+    (unchecked: a segment at 0.3 m/s). The same gap on a rod at 0.5 m/s, whose step across it is longer, is
+    bridged."""
+    frames, p1, p2, vel = slow_rod(n=161, seed=7, noise=4e-4)
+    keep = (frames < 150) | (frames == 160)
+    off = np.where((frames == 160)[:, None], np.array([0.028, 0.021, 0.0]), 0.0)
+    a, b, fr = (p1 + off)[keep], (p2 + off)[keep], frames[keep]
+    raw = fit_track(fr, a, b, fps=FPS, params=FitParams(**RAW))
+    assert np.linalg.norm(raw.velocity[-1]) > 0.25
+    f = fit_track(fr, a, b, fps=FPS)
+    assert f.frames[-1] == 149 and len(f.kink_frames) == 0
+    assert np.max(np.linalg.norm(f.velocity - vel[:150], axis=1)) < 0.01
+    fast = np.array([0.5, 0.0, 0.0])
+    move = np.outer(frames / FPS, fast - vel[0])
+    f = fit_track(fr, (p1 + move)[keep], (p2 + move)[keep], fps=FPS)
+    assert f.frames[-1] == 160 and f.splits is None and len(f.kink_frames) == 0
+    np.testing.assert_allclose(f.velocity[-1], fast, atol=0.01)
+
+
 def test_two_real_collisions_a_few_frames_apart_are_kept():
     """A rod sent back (−v) and, 5 frames later, forward again (+v), as between two rods: the velocity returns,
     but the excursion is 2 times the rod's speed, not more than 4: both kinks and the reversed segment stay."""
