@@ -1204,6 +1204,26 @@ def measured_rodtypes(path, experiment: Experiment, particles: np.ndarray) -> di
     return {p: r for p, r in out.items() if p in wanted}
 
 
+def _measured_rows(path, ids: np.ndarray, n_fit: np.ndarray) -> np.ndarray:
+    """Rows of each track (sorted `ids`) that were measured: its ``/rods`` rows with 3D endpoints; the fitted
+    rows `n_fit` where the file has no ``/rods``. Fitted rows alone also count the frames interpolated across
+    gaps, which would let a ghost seen in a few frames far apart pass as a long track.
+    """
+    from tracker import store
+
+    if not store.has_group(path, "rods"):
+        return n_fit
+    rods = store.read_table(path, "rods", columns=["particle", "p1"])
+    seen = rods["particle"][(rods["particle"] >= 0) & np.all(np.isfinite(rods["p1"]), axis=1)]
+    pid, cnt = np.unique(seen, return_counts=True)
+    out = np.zeros(len(ids), dtype=np.int64)
+    if len(pid):
+        pos = np.clip(np.searchsorted(pid, ids), 0, len(pid) - 1)
+        hit = pid[pos] == ids
+        out[hit] = cnt[pos[hit]]
+    return out
+
+
 def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: float | None = None,
                  n_boot: int = 200, seed: int = 0, tracked_only: bool = False, bin_width: float = 0.5,
                  merge_frames: float = 2.0, min_track_time: float = MIN_TRACK_TIME) -> Analysis:
@@ -1229,11 +1249,12 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
     merge_frames : float
         Truth only: contacts of one particle with one partner closer than this many frames count once.
     min_track_time : float
-        Measured data only: tracks with fitted rows for this long or less (s; rows / fps) are left out, with a
-        note. Such short tracks are mostly ghosts (a wrong stereo pair followed for a few frames) whose
-        straight fits can be fast: on the full simulated drop's detected rods 19 tracks of at most 10 rows, 0.12 %
-        of the rows, held a quarter of the late cooling's kinetic energy and doubled the thick rods' Haff time
-        (docs/analysis.md). 0: keep every track.
+        Measured data only: tracks seen for this long or less (s; their ``/rods`` rows with 3D endpoints /
+        fps, or their fitted rows when there is no ``/rods``) are left out, with a note. Such short tracks are
+        mostly ghosts (a wrong stereo pair followed for a few frames) whose straight fits can be fast: on the
+        full simulated drop's detected rods 19 tracks of at most 10 rows, 0.12 % of the rows, held a quarter of
+        the late cooling's kinetic energy and doubled the thick rods' Haff time (docs/analysis.md); fitted
+        across their gaps, ghosts seen in 3–6 frames ran to 11–25 fitted rows. 0: keep every track.
 
     Raises
     ------
@@ -1267,7 +1288,8 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
         _check(isinstance(min_track_time, int | float) and math.isfinite(min_track_time) and min_track_time >= 0,
                "min_track_time", "must be a finite number >= 0")
         ids, n_rows = np.unique(fit["particle"], return_counts=True)
-        short = ids[n_rows / exp.fps <= min_track_time] if min_track_time > 0 else ids[:0]
+        n_seen = _measured_rows(path, ids, n_rows)
+        short = ids[n_seen / exp.fps <= min_track_time] if min_track_time > 0 else ids[:0]
         if len(short):
             gone = np.isin(fit["particle"], short)
             fit = fit.select(~gone)
