@@ -170,7 +170,7 @@ class FitParams:
     noise_scale: float | tuple[float, float, float] = 1.0
     max_gap: int = 10
     jump_ratio: float = 8.0
-    excursion_ratio: float = 4.0
+    excursion_ratio: float = 2.5
     excursion_frames: float = 8.0
 
     def __post_init__(self) -> None:

@@ -312,9 +312,24 @@ def test_a_far_link_across_a_gap_is_cut_off_on_a_slow_noisy_rod():
     np.testing.assert_allclose(f.velocity[-1], fast, atol=0.01)
 
 
+def test_a_wandering_error_three_times_the_rods_speed_is_left_out():
+    """Frames 70–75 drift 2 mm off and back at 67 mm/s (an end placed wrong over a few frames, growing and
+    shrinking), on a rod at 22 mm/s: no step is a jump; the fit follows it with three kinks (0.065 m/s off)
+    when excursions must be 4 times the rod's speed (the default before), and at 2.5 (the default) the
+    excursion is found and its frames left out: no kink, the velocity right everywhere."""
+    frames, p1, p2, vel = slow_rod(seed=8)
+    k = np.arange(len(frames))
+    off = np.outer(np.clip(np.minimum(k - 69, 76 - k), 0, None) * 0.67e-3, [0.0, 1.0, 0.0])
+    before = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(excursion_ratio=4.0))
+    assert len(before.kink_frames) == 3 and np.max(np.linalg.norm(before.velocity - vel, axis=1)) > 0.05
+    f = fit_track(frames, p1 + off, p2 + off, fps=FPS)
+    assert len(f.kink_frames) == 0 and set(np.flatnonzero(~f.observed)) == set(range(69, 77))
+    assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
+
+
 def test_two_real_collisions_a_few_frames_apart_are_kept():
     """A rod sent back (−v) and, 5 frames later, forward again (+v), as between two rods: the velocity returns,
-    but the excursion is 2 times the rod's speed, not more than 4: both kinks and the reversed segment stay."""
+    but the excursion is 2 times the rod's speed, not more than 2.5: both kinks and the reversed segment stay."""
     rng = np.random.default_rng(4)
     v = np.array([0.08, -0.04, 0.02])
     t = np.arange(160.0)

@@ -61,7 +61,7 @@ def add_fit_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -
                              "of a spike are left out (default 8; 0: off)")
     parser.add_argument("--excursion-ratio", type=float, default=None,
                         help="kinks a few frames apart whose velocity changes cancel, this many times faster than "
-                             "the rod around them, are a measurement error: left out or split (default 4; 0: off)")
+                             "the rod around them, are a measurement error: left out or split (default 2.5; 0: off)")
     parser.add_argument("--wall-tol", type=float, default=None,
                         help="largest end-cap gap to a wall for a wall collision, m; default 0.0025")
 
