@@ -941,7 +941,7 @@ def _run_chunk(args: tuple) -> list[tuple[int, FrameMatch]]:
     return list(_iter_frames(*args))
 
 
-def reconstruct_experiment(path: Any, rig: StereoRig, *, cams: list[str] | None = None, joint: bool = False,
+def reconstruct_experiment(path: Any, rig: StereoRig, *, cams: list[str] | None = None, joint: bool = True,
                            options: MatchOptions | None = None, workers: int = 1, scheduler: str | None = None,
                            force: bool = False, quiet: bool = False,
                            calibration_attrs: Mapping[str, Any] | None = None) -> Any:
@@ -959,8 +959,9 @@ def reconstruct_experiment(path: Any, rig: StereoRig, *, cams: list[str] | None 
         the file two detection groups, the rig's cameras in order under the detection names (camera order of
         the experiment). A two-camera rig whose names differ from `cams` is applied in order.
     joint : bool
-        Use the previous frame's 3D rods to resolve ambiguous matches (frames processed in order; a frame
-        without a matched previous frame ``f − 1`` is matched plainly).
+        Use the previous frame's 3D rods to resolve ambiguous matches (default; frames processed in order; a
+        frame without a matched previous frame ``f − 1`` is matched plainly). On the full simulated drop's
+        detections it raises tracking IDF1 0.770 → 0.812 (docs/reconstruction.md).
     options : MatchOptions, optional
     workers : int
         Processes over chunks of consecutive frames (joint mode re-matches one frame before each chunk).

@@ -288,11 +288,14 @@ def test_process_options_reach_the_stages():
 
     args = build_parser().parse_args(["process", "a", "b", "--calib", "c.json", "--out", "e.h5", "--memory", "7",
                                       "--kink-cost", "9", "--wall-tol", "0.003", "--min-rod-length", "20",
-                                      "--joint", "--frames-range", "5:50", "--bootstrap", "0", "--from", "track",
-                                      "--correct-pairings"])
+                                      "--no-joint", "--two-ends-only", "--frames-range", "5:50", "--bootstrap", "0",
+                                      "--from", "track", "--correct-pairings"])
     kw = options_from_args(args)
     assert kw["track"].memory == 7 and kw["track"].correct_pairings is True
     assert kw["fit"].kink_cost == 9 and kw["fit"].omega_kink_cost == 12
     assert kw["collisions"].wall_tol == 0.003
     assert kw["detect"].min_length == 20 and kw["detect"].frame_range == (5, 50)
-    assert kw["reconstruct"].joint is True and kw["analyze"].bootstrap == 0 and kw["start"] == "track"
+    assert kw["reconstruct"].joint is False and kw["reconstruct"].one_end is False
+    assert kw["analyze"].bootstrap == 0 and kw["start"] == "track"
+    plain = options_from_args(build_parser().parse_args(["process", "a", "b", "--calib", "c.json", "--out", "e.h5"]))
+    assert plain["reconstruct"].joint is True and plain["reconstruct"].one_end is True  # the defaults

@@ -65,7 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("reconstruct (rodtrack reconstruct)")
     g.add_argument("--world", default=None, help="ParticleTracking world transform JSON")
     g.add_argument("--cams", default=None, help="camera names of CAM1 and CAM2, e.g. cam1,cam2")
-    g.add_argument("--joint", action="store_true", help="also use the previous frame to resolve ambiguities")
+    g.add_argument("--joint", action=argparse.BooleanOptionalAction, default=True,
+                   help="use the previous frame's 3D rods to resolve ambiguous matches (--no-joint: each frame "
+                        "on its own)")
     g.add_argument("--gate", type=float, default=6.0, metavar="PX",
                    help="epipolar gate per endpoint (Sampson distance, ideal px)")
     g.add_argument("--no-match-cost", type=float, default=40.0, metavar="PX",

@@ -10,8 +10,9 @@ HELP = "triangulate and stereo-match the detections into 3D rods"
 DESCRIPTION = """\
 Stereo-match the 2D rods of two cameras (/detections/<cam>) frame by frame and colour by colour, triangulate
 them and write /rods (particle = -1) and /calibration. Rods seen by one camera only are kept with det = -1
-for the other camera and NaN endpoints. --joint also uses the previous frame's 3D rods to resolve ambiguous
-matches (rods lying close to an epipolar plane). Accepts native, ParticleTracking and OpenCV calibrations;
+for the other camera and NaN endpoints; rods one view shows shortened are matched on the end both views agree
+on. The previous frame's 3D rods resolve ambiguous matches (rods lying close to an epipolar plane; --no-joint:
+each frame on its own). Accepts native, ParticleTracking and OpenCV calibrations;
 --world maps a ParticleTracking (camera-1 frame) calibration into the experiment frame."""
 
 
@@ -21,7 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", required=True, help="calibration (native, ParticleTracking or OpenCV)")
     p.add_argument("--world", default=None, help="ParticleTracking world transform JSON")
     p.add_argument("--cams", default=None, help="cameras to use, e.g. cam1,cam2")
-    p.add_argument("--joint", action="store_true", help="also use the previous frame to resolve ambiguities")
+    p.add_argument("--joint", action=argparse.BooleanOptionalAction, default=True,
+                   help="use the previous frame's 3D rods to resolve ambiguous matches (--no-joint: each frame "
+                        "on its own)")
     p.add_argument("--force", action="store_true", help="replace hand-corrected /rods")
     p.add_argument("--gate", type=float, default=6.0, metavar="PX",
                    help="epipolar gate per endpoint (Sampson distance, ideal px)")

@@ -133,7 +133,7 @@ class ReconstructOptions:
         The two camera names, camera 1 first (default: the experiment's first two). CAM1's frames become
         ``/detections/<cams[0]>``.
     joint : bool
-        Also use the previous frame to resolve ambiguous matches.
+        Use the previous frame to resolve ambiguous matches (default; `reconstruct.match`'s joint mode).
     gate : float
         Epipolar gate per endpoint, ideal px.
     no_match_cost : float
@@ -146,7 +146,7 @@ class ReconstructOptions:
 
     world: str | None = None
     cams: tuple[str, str] | None = None
-    joint: bool = False
+    joint: bool = True
     gate: float = 6.0
     no_match_cost: float = 40.0
     one_end: bool = True
