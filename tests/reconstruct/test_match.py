@@ -347,6 +347,10 @@ def test_rods_shortened_in_one_view_are_matched_on_one_end():
     a = rig["cam1"].project(fm.p1[m][whole1])
     b = np.stack([d1["x1"], d1["y1"]], 1)[fm.det[m, 0][whole1]]
     assert np.median(np.linalg.norm(a - b, axis=1)) < 1.0
+    # FrameMatch.one_end marks the one-end matches: changed rods only, most of them
+    t1 = o1[fm.det[m, 0]]
+    assert not fm.one_end[m][~changed[t1]].any() and fm.one_end[m][changed[t1]].mean() >= 0.8
+    assert not fm.one_end[~m].any() and not plain.one_end.any()
     # the rods seen whole are matched as before
     whole = ~changed[o1[plain.det[plain.matched, 0]]]
     assert np.allclose(np.sort(plain.p1[plain.matched][whole], axis=0),

@@ -87,6 +87,7 @@ def test_reconstruct_experiment_writes_rods_and_calibration(tmp_path):
     assert np.allclose(cal["cam2"].K, rig["cam2"].K) and np.allclose(cal["cam2"].dist, rig["cam2"].dist)
     assert store.group_attrs(path, "calibration")["source"] == "test"
     assert back.attrs["n_frames"] == 6 and back.attrs["joint"] is True
+    assert back.attrs["n_one_end"] == 0  # whole rods: matched on both ends
 
 
 def test_corrected_rods_are_protected(tmp_path):
