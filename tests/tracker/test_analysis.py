@@ -488,29 +488,38 @@ def test_measured_analysis_takes_rod_types_from_rods_or_colour(tmp_path, truth_d
     assert [len(c.particles) for c in ana2.components] == [len(c.particles) for c in ana.components]
 
 
-def test_short_ghost_tracks_are_left_out(tmp_path, truth_drop):
-    """A ghost (a wrong stereo pair followed for 10 frames, 0.1 s) crossing the cooling at 0.25 m/s: with it the
-    thick rods' Haff time is off by a factor, left out (`min_track_time` 0.1 s, the default) it is the truth's
-    again, and the note says so; `min_track_time` 0 keeps it."""
+def _ghost_drop(tmp_path, truth_drop, n_fit, every=1):
+    """The measured copy of the truth drop with a ghost track (particle 9999, a thick rod's colour) crossing the
+    cooling at 0.25 m/s: `n_fit` /fit rows from frame 500 on, and a /rods row on every `every`-th of them.
+    Returns (the file, the truth's Haff τ of the thick rods' total energy, the thick type)."""
     path, exp, _ = truth_drop
     meas = tmp_path / "exp.h5"
     measured_copy(path, meas)
     truth = analyze_file(path, truth=True, tracked_only=True, n_boot=0)
     fit = store.read_table(meas, "fit")
     rods = store.read_table(meas, "rods")
-    fr = np.arange(500, 510)
-    ghost = {"frame": fr, "particle": np.full(10, 9999), "center": np.outer(fr - 500, [0.0025, 0.0, 0.0]),
-             "velocity": np.tile([0.25, 0.0, 0.0], (10, 1)), "axis": np.tile([0.0, 0.0, 1.0], (10, 1)),
-             "omega": np.zeros((10, 3))}
+    fr = np.arange(500, 500 + n_fit)
+    ghost = {"frame": fr, "particle": np.full(n_fit, 9999), "center": np.outer(fr - 500, [0.0025, 0.0, 0.0]),
+             "velocity": np.tile([0.25, 0.0, 0.0], (n_fit, 1)), "axis": np.tile([0.0, 0.0, 1.0], (n_fit, 1)),
+             "omega": np.zeros((n_fit, 3))}
     fit = Table({k: np.concatenate([fit[k], np.asarray(v, dtype=fit[k].dtype)]) for k, v in ghost.items()})
     thick = [i + 1 for i, r in enumerate(exp.rod_types) if r.name == "thick"][0]
-    row = {"frame": fr, "particle": np.full(10, 9999), "color": np.full(10, rods["color"][rods["rodtype"] == thick][0]),
-           "rodtype": np.full(10, thick), "p1": ghost["center"], "p2": ghost["center"] + [0.0, 0.0, 0.01],
-           "reproj_err": np.zeros(10), "det": -np.ones((10, 2), int)}
+    seen, c = fr[::every], ghost["center"][::every]
+    n = len(seen)
+    row = {"frame": seen, "particle": np.full(n, 9999), "color": np.full(n, rods["color"][rods["rodtype"] == thick][0]),
+           "rodtype": np.full(n, thick), "p1": c, "p2": c + [0.0, 0.0, 0.01], "reproj_err": np.zeros(n),
+           "det": -np.ones((n, 2), int)}
     rods = Table({k: np.concatenate([rods[k], np.asarray(v, dtype=rods[k].dtype)]) for k, v in row.items()})
     store.write_table(meas, "fit", fit, force=True)
     store.write_table(meas, "rods", rods, force=True)
-    tau_true = truth.haff[(thick, "total")].tau
+    return meas, truth.haff[(thick, "total")].tau, thick
+
+
+def test_short_ghost_tracks_are_left_out(tmp_path, truth_drop):
+    """A ghost (a wrong stereo pair followed for 10 frames, 0.1 s) crossing the cooling at 0.25 m/s: with it the
+    thick rods' Haff time is off by a factor, left out (`min_track_time` 0.1 s, the default) it is the truth's
+    again, and the note says so; `min_track_time` 0 keeps it."""
+    meas, tau_true, thick = _ghost_drop(tmp_path, truth_drop, 10)
     kept = analyze_file(meas, n_boot=0, min_track_time=0.0)
     assert abs(kept.haff[(thick, "total")].tau / tau_true - 1) > 0.3
     ana = analyze_file(meas, n_boot=0)
@@ -524,27 +533,7 @@ def test_short_ghost_tracks_are_left_out(tmp_path, truth_drop):
 def test_a_ghost_fitted_across_gaps_counts_its_measured_rows(tmp_path, truth_drop):
     """A ghost seen in 5 frames spread over 20 (its fit bridges the gaps between them: 20 /fit rows, 0.2 s) is
     left out all the same: `min_track_time` counts the /rods rows with 3D endpoints, not the fitted rows."""
-    path, exp, _ = truth_drop
-    meas = tmp_path / "exp.h5"
-    measured_copy(path, meas)
-    truth = analyze_file(path, truth=True, tracked_only=True, n_boot=0)
-    fit = store.read_table(meas, "fit")
-    rods = store.read_table(meas, "rods")
-    fr = np.arange(500, 520)
-    ghost = {"frame": fr, "particle": np.full(20, 9999), "center": np.outer(fr - 500, [0.0025, 0.0, 0.0]),
-             "velocity": np.tile([0.25, 0.0, 0.0], (20, 1)), "axis": np.tile([0.0, 0.0, 1.0], (20, 1)),
-             "omega": np.zeros((20, 3))}
-    fit = Table({k: np.concatenate([fit[k], np.asarray(v, dtype=fit[k].dtype)]) for k, v in ghost.items()})
-    thick = [i + 1 for i, r in enumerate(exp.rod_types) if r.name == "thick"][0]
-    seen = fr[::4]
-    c = ghost["center"][::4]
-    row = {"frame": seen, "particle": np.full(5, 9999),
-           "color": np.full(5, rods["color"][rods["rodtype"] == thick][0]), "rodtype": np.full(5, thick),
-           "p1": c, "p2": c + [0.0, 0.0, 0.01], "reproj_err": np.zeros(5), "det": -np.ones((5, 2), int)}
-    rods = Table({k: np.concatenate([rods[k], np.asarray(v, dtype=rods[k].dtype)]) for k, v in row.items()})
-    store.write_table(meas, "fit", fit, force=True)
-    store.write_table(meas, "rods", rods, force=True)
-    tau_true = truth.haff[(thick, "total")].tau
+    meas, tau_true, thick = _ghost_drop(tmp_path, truth_drop, 20, every=4)
     ana = analyze_file(meas, n_boot=0)
     assert ana.haff[(thick, "total")].tau == pytest.approx(tau_true)
     assert any("1 tracks seen for 0.1 s or less (20 rows)" in n for n in ana.notes)
