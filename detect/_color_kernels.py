@@ -122,119 +122,9 @@ def _median_hist(hist, n):
     return (float(lo) + float(hi)) / 2.0
 
 
-@njit(cache=True, nogil=True)
-def bright_background(image, labels, bright_min, out):
-    """Background pixels brighter than the wall: white objects and glare (`detect.color`'s second join).
-
-    image : (H, W, 3) uint8 BGR; labels : (H, W) uint8 classes (0 background); bright_min : the least sum of
-    B, G and R; out : (H, W) uint8, filled with 255 where labels is 0 and the sum exceeds `bright_min`, else 0.
-    """
-    h, w = labels.shape
-    for y in range(h):
-        for x in range(w):
-            v = np.uint8(0)
-            if labels[y, x] == 0:
-                if np.int32(image[y, x, 0]) + np.int32(image[y, x, 1]) + np.int32(image[y, x, 2]) > bright_min:
-                    v = np.uint8(255)
-            out[y, x] = v
-
-
 # --------------------------------------------------------------------------------------------------------
-# connected components of equal labels
+# connected components of the tracked classes
 # --------------------------------------------------------------------------------------------------------
-
-
-@njit(cache=True, nogil=True)
-def _find(parent, i):
-    root = i
-    while parent[root] != root:
-        root = parent[root]
-    while parent[i] != root:  # path compression
-        nxt = parent[i]
-        parent[i] = root
-        i = nxt
-    return root
-
-
-@njit(cache=True, nogil=True)
-def _union(parent, a, b):
-    ra = _find(parent, a)
-    rb = _find(parent, b)
-    if ra < rb:
-        parent[rb] = ra
-        return ra
-    if rb < ra:
-        parent[ra] = rb
-    return rb if rb < ra else ra
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _same(a, b, active, by_label):
-    return a == b if by_label else active[a]
-
-
-@njit(cache=True, nogil=True)
-def label_components(labels, active, min_area, by_label):
-    """8-connected components of the pixels whose label is active (``active`` : (256,) bool), with their
-    pixel lists; with `by_label` only pixels of the same label connect.
-
-    Returns
-    -------
-    comp_label : (K,) uint8
-        Label of each component's last pixel (its label when `by_label`); components with fewer than
-        `min_area` pixels are dropped.
-    start : (K + 1,) int64
-        Component k owns pixels ``start[k]:start[k + 1]`` of `xs`, `ys`.
-    xs, ys : (P,) int32
-        Pixel columns and rows, component by component, in raster order within a component.
-    """
-    h, w = labels.shape
-    ids = np.empty((h, w), np.int32)
-    parent = np.empty(h * w + 1, np.int32)
-    nprov = 0
-    for y in range(h):
-        for x in range(w):
-            v = labels[y, x]
-            if not active[v]:
-                ids[y, x] = -1
-                continue
-            cur = -1
-            # neighbours already visited: left, up-left, up, up-right
-            if x > 0 and _same(labels[y, x - 1], v, active, by_label):
-                cur = ids[y, x - 1]
-            if y > 0:
-                if x > 0 and _same(labels[y - 1, x - 1], v, active, by_label):
-                    n = ids[y - 1, x - 1]
-                    cur = n if cur < 0 else _union(parent, cur, n)
-                if _same(labels[y - 1, x], v, active, by_label):
-                    n = ids[y - 1, x]
-                    cur = n if cur < 0 else _union(parent, cur, n)
-                if x + 1 < w and _same(labels[y - 1, x + 1], v, active, by_label):
-                    n = ids[y - 1, x + 1]
-                    cur = n if cur < 0 else _union(parent, cur, n)
-            if cur < 0:
-                cur = nprov
-                parent[nprov] = nprov
-                nprov += 1
-            ids[y, x] = cur
-    count = np.zeros(nprov, np.int64)
-    for y in range(h):
-        for x in range(w):
-            i = ids[y, x]
-            if i >= 0:
-                r = _find(parent, i)
-                ids[y, x] = r
-                count[r] += 1
-    final, k = _number_kept(parent[:nprov], count, min_area)
-    start, pos, xs, ys, comp_label = _pixel_lists(final, count, k)
-    for y in range(h):
-        for x in range(w):
-            i = ids[y, x]
-            if i >= 0:
-                f = final[i]
-                if f >= 0:
-                    _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
-    return comp_label, start, xs, ys
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -253,9 +143,9 @@ def _number_kept(root, count, min_area):
 
 @njit(cache=True, nogil=True, inline="always")
 def _pixel_lists(final, count, k):
-    """The layout of `label_components`' pixel lists for the k components kept (final[i]: the component
-    of provisional id i, -1 dropped; count[i]: its pixels): (start, pos: the next free slot of each, xs, ys,
-    comp_label), the lists to be filled in raster order by `_put_pixel`.
+    """The layout of `label_runs`' pixel lists for the k components kept (final[i]: the component of
+    provisional id i, -1 dropped; count[i]: its pixels): (start, pos: the next free slot of each, xs, ys,
+    comp_label), the lists to be filled in raster order.
     """
     start = np.zeros(k + 1, np.int64)
     for i in range(len(final)):
@@ -268,99 +158,6 @@ def _pixel_lists(final, count, k):
     ys = np.empty(start[k], np.int32)
     comp_label = np.zeros(k, np.uint8)
     return start, pos, xs, ys, comp_label
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _put_pixel(f, x, y, label, pos, xs, ys, comp_label):
-    """Append pixel (x, y) of label `label` to component f's list (`_pixel_lists`)."""
-    p = pos[f]
-    xs[p] = x
-    ys[p] = y
-    pos[f] = p + 1
-    comp_label[f] = label
-
-
-@njit(cache=True, nogil=True)
-def gather_components(ids, n, labels, min_area):
-    """Pixel lists of the components of an (H, W) int32 label image `ids` (0 = none, 1 .. n - 1 components,
-    as ``cv2.connectedComponents`` gives them), in the layout of `label_components`: components numbered
-    by their first pixel in raster order (whatever order `ids` numbers them in), pixels in raster order,
-    components with fewer than `min_area` pixels dropped.
-
-    Returns
-    -------
-    comp_label, start, xs, ys
-        As `label_components` (comp_label: the `labels` value of each component's last pixel).
-    comp_id : (K,) int32
-        The component's number in `ids`.
-    boxes : (K, 4) int32
-        x0, y0, x1, y1: the component's pixel bounding box (inclusive).
-    """
-    h, w = ids.shape
-    # no frame-sized scratch: a first pass over the frame counts each component's pixels, ranks the
-    # components by their first pixel and takes their boxes; the second writes the pixel lists (in raster
-    # order), over the kept components' boxes when they cover less than the frame
-    count = np.zeros(n, np.int64)
-    rank = np.full(n, -1, np.int64)
-    bx = np.empty((n, 4), np.int64)
-    nseen = 0
-    for y in range(h):
-        for x in range(w):
-            i = ids[y, x]
-            if i > 0:
-                if rank[i] < 0:
-                    rank[i] = nseen
-                    nseen += 1
-                    bx[i, 0] = x
-                    bx[i, 1] = y
-                    bx[i, 2] = x
-                if x < bx[i, 0]:
-                    bx[i, 0] = x
-                if x > bx[i, 2]:
-                    bx[i, 2] = x
-                bx[i, 3] = y
-                count[i] += 1
-    by_rank = np.empty(nseen, np.int64)
-    for i in range(n):
-        if rank[i] >= 0:
-            by_rank[rank[i]] = i
-    final = np.full(n, -1, np.int64)
-    k = 0
-    for r in range(nseen):
-        i = by_rank[r]
-        if count[i] >= min_area:
-            final[i] = k
-            k += 1
-    start, pos, xs, ys, comp_label = _pixel_lists(final, count, k)
-    comp_id = np.empty(k, np.int32)
-    for i in range(n):
-        if final[i] >= 0:
-            comp_id[final[i]] = i
-    boxes = np.empty((k, 4), np.int32)
-    area = 0
-    for f in range(k):
-        i = comp_id[f]
-        for j in range(4):
-            boxes[f, j] = bx[i, j]
-        area += (bx[i, 2] - bx[i, 0] + 1) * (bx[i, 3] - bx[i, 1] + 1)
-    if area < h * w:
-        # each component's box in raster order: its pixels in raster order
-        for f in range(k):
-            i = comp_id[f]
-            for y in range(bx[i, 1], bx[i, 3] + 1):
-                for x in range(bx[i, 0], bx[i, 2] + 1):
-                    if ids[y, x] == i:
-                        _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
-        return comp_label, start, xs, ys, comp_id, boxes
-    for y in range(h):
-        for x in range(w):
-            i = ids[y, x]
-            if i <= 0:
-                continue
-            f = final[i]
-            if f >= 0:
-                _put_pixel(f, x, y, labels[y, x], pos, xs, ys, comp_label)
-    return comp_label, start, xs, ys, comp_id, boxes
 
 
 @njit(cache=True, nogil=True)
@@ -377,15 +174,19 @@ def label_runs(labels, active, min_area):
     """8-connected components of the pixels whose class is `active` (any active classes together), with
     their pixel lists, from the rows' runs: one pass over the frame lists each row's runs of active pixels,
     a union-find joins the runs that touch a run of the row above (8-connected: their columns overlap or
-    meet diagonally), and the pixel lists are written from the runs. The same lists as
-    `label_components(labels, active, min_area, False)` and `gather_components` of OpenCV's labelling:
+    meet diagonally), and the pixel lists are written from the runs. The same lists as scipy's and
+    OpenCV's 8-connected labellings gathered (`_color_reference.label_components`, `gather_components`):
     components numbered by their first pixel in raster order (a component's root is its first run, the
     runs are listed in raster order), pixels in raster order, fewer than `min_area` pixels dropped.
 
     Returns
     -------
-    comp_label, start, xs, ys
-        As `label_components` (comp_label: the `labels` value of each component's last pixel).
+    comp_label : (K,) uint8
+        The `labels` value of each component's last pixel.
+    start : (K + 1,) int64
+        Component k owns pixels ``start[k]:start[k + 1]`` of `xs`, `ys`.
+    xs, ys : (P,) int32
+        Pixel columns and rows, component by component, in raster order within a component.
     boxes : (K, 4) int32
         x0, y0, x1, y1: the component's pixel bounding box (inclusive).
     """
@@ -2031,8 +1832,8 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
 def join_pieces_bright(p1, p2, lab, npix, wrms, image, labels, bright_min, widths, max_len, cos_max, max_gap,
                        cover):
     """`join_pieces` where a gap's pixels are covered where they are background brighter than `bright_min`
-    (the sum of B, G and R; white objects and glare): the pixels that `bright_background` marks, read only
-    where a gap is tested instead of a mask of the whole frame.
+    (the sum of B, G and R; white objects and glare): the pixels that `_color_reference.bright_background`
+    marks, read only where a gap is tested instead of a mask of the whole frame.
     """
     return _join_pieces(p1, p2, lab, npix, wrms, labels, image, float(bright_min), widths, max_len, cos_max,
                         max_gap, cover)

@@ -53,26 +53,20 @@ def classify(image: np.ndarray, lut: np.ndarray, chan: np.ndarray, bits: int) ->
 
 
 def bright_background(image: np.ndarray, labels: np.ndarray, bright_min: float) -> np.ndarray:
-    """`_color_kernels.bright_background`: (H, W) uint8, 255 on background brighter than `bright_min`."""
+    """Background brighter than the wall (white objects and glare; what `_color_kernels.join_pieces_bright`
+    reads at a gap's pixels): (H, W) uint8, 255 where labels is 0 and the sum of B, G and R exceeds
+    `bright_min`.
+    """
     bright = image.astype(np.int32).sum(axis=2) > bright_min
     return np.where((labels == 0) & bright, 255, 0).astype(np.uint8)
 
 
-def label_components(labels: np.ndarray, active: np.ndarray, min_area: int, by_label: bool):
-    """`_color_kernels.label_components` with scipy.ndimage.label: components numbered by their first pixel
-    in raster order, pixels in raster order.
+def label_components(labels: np.ndarray, active: np.ndarray, min_area: int):
+    """`_color_kernels.label_runs` (its first four outputs) with scipy.ndimage.label: the 8-connected
+    components of the active classes numbered by their first pixel in raster order, pixels in raster order.
     """
-    structure = np.ones((3, 3), bool)
-    comps = []
-    if by_label:
-        for v in np.unique(labels):
-            if not active[v]:
-                continue
-            lab, n = ndimage.label(labels == v, structure=structure)
-            comps += [np.flatnonzero(lab == k) for k in range(1, n + 1)]
-    else:
-        lab, n = ndimage.label(active[labels], structure=structure)
-        comps += [np.flatnonzero(lab == k) for k in range(1, n + 1)]
+    lab, n = ndimage.label(active[labels], structure=np.ones((3, 3), bool))
+    comps = [np.flatnonzero(lab == k) for k in range(1, n + 1)]
     comps = [c for c in comps if len(c) >= min_area]
     comps.sort(key=lambda c: c[0])
     w = labels.shape[1]
@@ -90,8 +84,9 @@ def ridge_values(dt: np.ndarray, floor: float) -> np.ndarray:
 
 
 def gather_components(ids: np.ndarray, n: int, labels: np.ndarray, min_area: int):
-    """`_color_kernels.gather_components`: the components of the label image `ids` (0 = none) numbered by
-    their first pixel in raster order, with their `ids` number and box.
+    """The components of a label image `ids` (0 = none; OpenCV's ``connectedComponents``, any numbering)
+    numbered by their first pixel in raster order, with their `ids` number and box: comp_label, start, xs, ys
+    as `_color_kernels.label_runs`, comp_id, boxes (x0, y0, x1, y1 inclusive).
     """
     flat = ids.ravel()
     fg = np.flatnonzero(flat)

@@ -75,7 +75,7 @@ CONTINUE = 0.25
 #: enough to be reported only).
 OWN_RUN = 0.5
 #: White objects and glare in front of rods (background brighter than GLARE times the wall's brightness,
-#: `_color_kernels.bright_background`) hide longer stretches than a rod does: a second join bridges gaps up
+#: `_color_reference.bright_background`) hide longer stretches than a rod does: a second join bridges gaps up
 #: to GLARE_GAP times the usual longest one that are at least GLARE_COVER on such pixels.
 GLARE = 1.3
 GLARE_GAP = 2.5
@@ -349,9 +349,9 @@ class ColorDetector:
 
     def _components(self, labels: np.ndarray) -> tuple:
         """8-connected components of the tracked classes with their pixel lists, from the rows' runs
-        (`_color_kernels.label_runs`; the same result as `_color_kernels.label_components(labels, tracked, 8,
-        False)` and as OpenCV's labelling gathered by `gather_components`, 3-4 times faster than the
-        latter). Returns comp_label, start, xs, ys and each component's box.
+        (`_color_kernels.label_runs`; the same result as scipy's and OpenCV's labellings gathered,
+        `_color_reference.label_components` and `gather_components`, 3-4 times faster than OpenCV's).
+        Returns comp_label, start, xs, ys and each component's box.
         """
         return _k.label_runs(labels, self._tracked, 8)
 
@@ -393,7 +393,7 @@ class ColorDetector:
         p1, p2, lab, npix, wrms = _k.join_pieces(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab, npix, wrms,
                                                  labels, widths, float(max_len or 0.0), JOIN_COS, max_gap, JOIN_COVER)
         if GLARE_GAP > 0 and len(p1) > 1:
-            # the cover is `_color_kernels.bright_background`'s, read at the gaps' pixels only
+            # the cover is `_color_reference.bright_background`'s, read at the gaps' pixels only
             p1, p2, lab, npix, wrms = _k.join_pieces_bright(np.ascontiguousarray(p1), np.ascontiguousarray(p2), lab,
                                                             npix, wrms, image, labels, GLARE * float(np.sum(wall)),
                                                             widths, float(max_len or 0.0), JOIN_COS,

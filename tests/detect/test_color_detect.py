@@ -207,16 +207,17 @@ def test_mean_sin_of_isotropic_rods():
 
 
 def test_fast_components_and_widths_are_the_former_ones(mixture_frames, detector):
-    """On rendered mixture frames the detector's components (OpenCV's labelling gathered) and expected
-    widths (the ridge from component boxes, for colours with few clean rods) are exactly those of the
-    union-find kernel and the frame-wide distance transform they replaced."""
+    """On rendered mixture frames the detector's components (the rows' runs) and expected widths (the ridge
+    from component boxes, for colours with few clean rods) are exactly scipy's labelling (the numpy
+    reference) and the frame-wide distance transform they replaced."""
     from detect import _color_kernels as K
+    from detect import _color_reference as R
 
     ridge_colours = 0
     for im, _ in mixture_frames:
         labels, _ = detector.classify(im)
         comps = detector._components(labels)
-        old = K.label_components(labels, detector._tracked, 8, False)
+        old = R.label_components(labels, detector._tracked, 8)
         for g, o in zip(comps[:4], old, strict=True):
             np.testing.assert_array_equal(g, o)
         shapes = K.component_shapes(*old[1:], labels)
@@ -356,22 +357,6 @@ def test_pieces_of_a_rod_behind_a_white_object_are_joined():
 def test_pieces_across_the_same_gap_of_bare_wall_stay_apart():
     got = _glare_scene((152, 150, 145))
     assert len(got) == 2
-
-
-def test_bright_background_matches_reference():
-    from detect import _color_kernels as K
-    from detect import _color_reference as R
-
-    rng = np.random.default_rng(5)
-    image = rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)
-    labels = rng.integers(0, 3, (40, 60), dtype=np.uint8)
-    out = np.empty(labels.shape, np.uint8)
-    for bright_min in (200.0, 450.0, 585.0):
-        K.bright_background(image, labels, bright_min, out)
-        ref = R.bright_background(image, labels, bright_min)
-        np.testing.assert_array_equal(out, ref)
-        assert out.any() and not out.all()
-    assert not np.any(out[labels != 0])
 
 
 def test_end_inside_its_own_class_goes_to_where_the_class_stops():

@@ -80,38 +80,29 @@ def test_ridge_values_match_reference_and_dilate():
     assert abs(float(np.median(2.0 * ridge)) - 10.0) <= 0.25
 
 
-@pytest.mark.parametrize("by_label", [False, True])
-def test_label_components_matches_scipy(by_label):
+def test_label_runs_matches_scipy():
+    """The detector's labelling from the rows' runs gives scipy's 8-connected components (the numpy
+    reference), on random speckle (diagonal contacts everywhere), with the components' boxes, and on rows that
+    do not start on an 8-byte word (the background is skipped a word at a time) and a strided view."""
     rng = np.random.default_rng(2)
     labels = (rng.random((64, 80)) < 0.35).astype(np.uint8) * rng.integers(1, 4, (64, 80)).astype(np.uint8)
     active = np.zeros(256, bool)
     active[[1, 2]] = True  # class 3 is not active
-    got = K.label_components(labels, active, 3, by_label)
-    ref = R.label_components(labels, active, 3, by_label)
-    for g, r in zip(got, ref, strict=True):
+    ref = R.label_components(labels, active, 3)
+    runs = K.label_runs(labels, active, 3)
+    for g, r in zip(runs[:4], ref, strict=True):
         np.testing.assert_array_equal(g, r)
-    assert len(got[1]) > 5  # the test has components to compare
-    if not by_label:
-        # the rows' runs (the detector's labelling) on random speckle: diagonal contacts everywhere
-        runs = K.label_runs(labels, active, 3)
-        for g, r in zip(runs[:4], ref, strict=True):
+    assert len(ref[1]) > 5  # the test has components to compare
+    comp_label, start, xs, ys, boxes = runs
+    for k in range(len(comp_label)):
+        px, py = xs[start[k]:start[k + 1]], ys[start[k]:start[k + 1]]
+        assert tuple(boxes[k]) == (px.min(), py.min(), px.max(), py.max())
+    assert np.all(active[labels[ys, xs]])  # every listed pixel is active
+    wide = labels.copy()
+    wide[:, 70:] = 0  # whole background words
+    for odd in (wide[:, :77], wide[:, :77].copy()):
+        for g, r in zip(K.label_runs(odd, active, 3)[:4], R.label_components(odd, active, 3), strict=True):
             np.testing.assert_array_equal(g, r)
-        comp_label, start, xs, ys, boxes = runs
-        for k in range(len(comp_label)):
-            px, py = xs[start[k]:start[k + 1]], ys[start[k]:start[k + 1]]
-            assert tuple(boxes[k]) == (px.min(), py.min(), px.max(), py.max())
-        # rows that do not start on an 8-byte word (the background is skipped a word at a time), a strided view
-        wide = labels.copy()
-        wide[:, 70:] = 0  # whole background words
-        for odd in (wide[:, :77], wide[:, :77].copy()):
-            for g, r in zip(K.label_runs(odd, active, 3)[:4], R.label_components(odd, active, 3, False), strict=True):
-                np.testing.assert_array_equal(g, r)
-    # every listed pixel is active, and with by_label a component holds one label
-    comp_label, start, xs, ys = got
-    assert np.all(active[labels[ys, xs]])
-    if by_label:
-        for k in range(len(comp_label)):
-            assert np.all(labels[ys[start[k]:start[k + 1]], xs[start[k]:start[k + 1]]] == comp_label[k])
 
 
 SCENES = {
@@ -137,7 +128,7 @@ def test_fit_component_matches_reference(name):
     wmax[4] = 2.2 * 7.0
     max_len = 90.0 if name == "collinear" else 0.0
     active = width > 0
-    _, start, xs, ys = K.label_components(labels, active, 8, False)
+    _, start, xs, ys, _ = K.label_runs(labels, active, 8)
     assert len(start) > 1
     buf = np.zeros((12, 9))
     for c in range(len(start) - 1):
@@ -174,7 +165,7 @@ def test_fit_components_finds_the_drawn_rods(name, expected):
     width[[1, 2, 4]] = 7.0
     wmax = np.zeros(256)
     wmax[4] = 2.2 * 7.0
-    _, start, xs, ys = K.label_components(labels, width > 0, 8, False)
+    _, start, xs, ys, _ = K.label_runs(labels, width > 0, 8)
     rows = K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0)
     K.trim_junctions(rows, labels, width)
     rows = rows[rows[:, 6] >= 100]  # the rods, not stray pixels
@@ -193,7 +184,7 @@ def test_trim_junctions_matches_reference_and_meets_at_the_apex(name):
     width = np.zeros(256)
     width[[1, 2, 4]] = 7.0
     wmax = np.zeros(256)
-    _, start, xs, ys = K.label_components(labels, width > 0, 8, False)
+    _, start, xs, ys, _ = K.label_runs(labels, width > 0, 8)
     rows = K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0)
     before = rows.copy()
     ref = R.trim_junctions(rows, labels, width)
@@ -218,7 +209,7 @@ def test_component_shapes_matches_reference():
     labels = _scene(rods=SCENES["cross_other"] + SCENES["single"], seed=4)
     active = np.zeros(256, bool)
     active[1:] = True
-    _, start, xs, ys = K.label_components(labels, active, 8, False)
+    _, start, xs, ys, _ = K.label_runs(labels, active, 8)
     np.testing.assert_allclose(K.component_shapes(start, xs, ys, labels), R.component_shapes(start, xs, ys, labels),
                                atol=1e-9)
 
@@ -339,10 +330,9 @@ def test_join_pieces_bright_is_join_pieces_on_the_bright_background_mask():
     widths = np.zeros(256)
     widths[[1, 2]] = 7.0
     rest = (widths, 0.0, math.cos(math.radians(8.0)), 40.0, 0.5)
-    mask = np.empty(labels.shape, np.uint8)
     counts = []
     for bright_min in (500.0, 700.0, 760.0):
-        K.bright_background(image, labels, bright_min, mask)
+        mask = R.bright_background(image, labels, bright_min)
         want = K.join_pieces(p1, p2, lab, npix, wrms, mask, *rest)
         got = K.join_pieces_bright(p1, p2, lab, npix, wrms, image, labels, bright_min, *rest)
         for g, r in zip(got, want, strict=True):
@@ -415,10 +405,10 @@ def _rod_scene(seed, shape=(90, 130), n=9):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_gather_components_of_opencv_labels_is_label_components(seed):
-    """OpenCV's labelling (any numbering) gathered by the kernel gives label_components' exact output,
-    both where the kept components' boxes cover less than the frame (their pixels read box by box) and
-    where a rod from corner to corner makes them cover more (one pass over the frame)."""
+def test_label_runs_is_opencvs_labelling_gathered(seed):
+    """OpenCV's labelling (raster- and block-ordered numbering) gathered gives the rows' runs' exact output
+    (lists, boxes, dtypes), on rod scenes whose components' boxes cover less than the frame and one where a
+    rod from corner to corner makes them cover more."""
     active = np.zeros(256, bool)
     active[1:4] = True
     k, _ = _check_gather(_rod_scene(seed), active)
@@ -439,12 +429,7 @@ def _check_gather(labels, active):
     runs = K.label_runs(labels, active, 8)
     for algo in (cv2.CCL_SAUF, cv2.CCL_SPAGHETTI):  # raster-ordered and block-ordered numbering
         n, ids = cv2.connectedComponentsWithAlgorithm(mask, 8, cv2.CV_32S, algo)
-        got = K.gather_components(ids, n, labels, 8)
-        old = K.label_components(labels, active, 8, False)
-        for g, o in zip(got[:4], old, strict=True):
-            np.testing.assert_array_equal(g, o)
-        for g, r in zip(got, R.gather_components(ids, n, labels, 8), strict=True):
-            np.testing.assert_array_equal(g, r)
+        got = R.gather_components(ids, n, labels, 8)
         # the rows' runs give the same lists and boxes (of the same dtypes)
         for g, r in zip(runs, (*got[:4], got[5]), strict=True):
             assert g.dtype == r.dtype
@@ -485,7 +470,7 @@ def test_class_ridge_from_component_boxes_is_the_whole_masks(seed):
     active = np.zeros(256, bool)
     active[1:4] = True
     n, ids = cv2.connectedComponents(active[labels].astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
-    comp_label, start, xs, ys, comp_id, boxes = K.gather_components(ids, n, labels, 8)
+    comp_label, start, xs, ys, comp_id, boxes = R.gather_components(ids, n, labels, 8)
     seen = 0
     for lbl in (1, 2, 3):
         got, count = K.class_ridge(labels, start, xs, ys, lbl, 1.5)
