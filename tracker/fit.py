@@ -171,7 +171,7 @@ class FitParams:
     max_gap: int = 10
     jump_ratio: float = 8.0
     excursion_ratio: float = 2.5
-    excursion_frames: float = 8.0
+    excursion_frames: float = 12.0
 
     def __post_init__(self) -> None:
         for name in ("jump_ratio", "excursion_ratio", "excursion_frames"):

@@ -327,6 +327,20 @@ def test_a_wandering_error_three_times_the_rods_speed_is_left_out():
     assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
 
 
+def test_a_wandering_error_over_ten_frames_is_left_out():
+    """The same drift over 10 frames (kinks at 67, 72 and 77, 3.35 mm off at its middle): kinks 10 frames apart
+    are an excursion with `excursion_frames` 12 (the default), not with 8 (the default before), which left
+    the three kinks and 0.065 m/s of velocity error."""
+    frames, p1, p2, vel = slow_rod(seed=8)
+    k = np.arange(len(frames))
+    off = np.outer(np.clip(np.minimum(k - 67, 77 - k), 0, None) * 0.67e-3, [0.0, 1.0, 0.0])
+    before = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(excursion_frames=8))
+    assert len(before.kink_frames) == 3 and np.max(np.linalg.norm(before.velocity - vel, axis=1)) > 0.05
+    f = fit_track(frames, p1 + off, p2 + off, fps=FPS)
+    assert len(f.kink_frames) == 0 and set(np.flatnonzero(~f.observed)) == set(range(67, 77))
+    assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
+
+
 def test_two_real_collisions_a_few_frames_apart_are_kept():
     """A rod sent back (−v) and, 5 frames later, forward again (+v), as between two rods: the velocity returns,
     but the excursion is 2 times the rod's speed, not more than 2.5: both kinks and the reversed segment stay."""
