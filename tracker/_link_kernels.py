@@ -201,13 +201,48 @@ def _observe(t, f, a1, a2, dt, cen, ax, vel, omg, nobs, last):
     last[t] = f
 
 
+@njit(cache=True)
+def _chord_speed(t, hc, hu, hf, hn, half, fps):
+    """Endpoint speed of track t from the oldest to the newest 3D row of its history ring (hn[t] >= 2), as
+    tracker.link._chord_speed.
+    """
+    K = hc.shape[1]
+    n = hn[t]
+    b = (n - 1) % K
+    a = (n - min(n, K)) % K
+    dtc = (hf[t, b] - hf[t, a]) / fps
+    v = _norm3(hc[t, b, 0] - hc[t, a, 0], hc[t, b, 1] - hc[t, a, 1], hc[t, b, 2] - hc[t, a, 2]) / dtc
+    ax, ay, az = hu[t, a, 0], hu[t, a, 1], hu[t, a, 2]
+    bx, by, bz = hu[t, b, 0], hu[t, b, 1], hu[t, b, 2]
+    cr = _norm3(ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)
+    ang = np.arctan2(cr, abs(ax * bx + ay * by + az * bz))
+    return v + ang / dtc * half[t]
+
+
+@njit(cache=True)
+def _quantile_est(speed, est, n_est, q):
+    """Linear-interpolation quantile q of speed[est], as tracker.link._quantile."""
+    xs = np.empty(n_est)
+    m = 0
+    for i in range(speed.shape[0]):
+        if est[i]:
+            xs[m] = speed[i]
+            m += 1
+    xs.sort()
+    pos = q * (n_est - 1)
+    k = int(np.floor(pos))
+    if k >= n_est - 1:
+        return xs[n_est - 1]
+    return xs[k] + (pos - k) * (xs[k + 1] - xs[k])
+
+
 # --------------------------------------------------------------------------------------------------------
 # the frame-by-frame pass of one colour
 # --------------------------------------------------------------------------------------------------------
 @njit(cache=True)
 def link_color(frame, p1, p2, sv, origin, d1, d2, alt1, alt2, fps, memory, sv_memory, max_speed, gate_min,
-               gate_factor, first_speed, repair_radius):
-    """Loop form of ``tracker.link._link_color_numpy`` (max_speed < 0: no cap).
+               gate_factor, first_speed, repair_radius, speed_window, pop_quantile):
+    """Loop form of ``tracker.link._link_color_numpy`` (max_speed < 0: no cap; pop_quantile < 0: the mean).
 
     Rows whose other endpoint pairing (alt1, alt2; NaN: none) an established track takes get it written
     into p1, p2 in place.
@@ -227,6 +262,11 @@ def link_color(frame, p1, p2, sv, origin, d1, d2, alt1, alt2, fps, memory, sv_me
     vel = np.zeros((n, 3))
     omg = np.zeros((n, 3))
     nobs = np.zeros(n, np.int64)
+    K = speed_window
+    hc = np.zeros((n, K, 3))
+    hu = np.zeros((n, K, 3))
+    hf = np.zeros((n, K), np.int64)
+    hn = np.zeros(n, np.int64)
     active = np.empty(n, np.int64)
     n_active = 0
     n_tracks = 0
@@ -294,16 +334,40 @@ def link_color(frame, p1, p2, sv, origin, d1, d2, alt1, alt2, fps, memory, sv_me
                 for k in range(3):
                     tmp[k] = omg[t, k] * dt[i]
                 _rotate(ax[t], tmp, up[i])
-                for k in range(3):
-                    c = cen[t, k] + vel[t, k] * dt[i]
-                    q1[i, k] = c - half[t] * up[i, k]
-                    q2[i, k] = c + half[t] * up[i, k]
+                # a slow track over a gap: centre velocity and gate speed from the chord over its last
+                # speed_window 3D rows (the two-point ones are its rows' noise, times the frames missing)
+                chord = K > 2 and hn[t] >= 3 and f - last3[t] > 1
+                sc = 0.0
+                if chord:
+                    sc = _chord_speed(t, hc, hu, hf, hn, half, fps)
+                    chord = sc <= gate_min * fps
+                if chord:
+                    nn = hn[t]
+                    b = (nn - 1) % K
+                    a0 = (nn - min(nn, K)) % K
+                    dtc = (hf[t, b] - hf[t, a0]) / fps
+                    for k in range(3):
+                        c = cen[t, k] + (hc[t, b, k] - hc[t, a0, k]) / dtc * dt[i]
+                        q1[i, k] = c - half[t] * up[i, k]
+                        q2[i, k] = c + half[t] * up[i, k]
+                else:
+                    for k in range(3):
+                        c = cen[t, k] + vel[t, k] * dt[i]
+                        q1[i, k] = c - half[t] * up[i, k]
+                        q2[i, k] = c + half[t] * up[i, k]
                 speed[i] = _norm3(vel[t, 0], vel[t, 1], vel[t, 2]) + _norm3(omg[t, 0], omg[t, 1], omg[t, 2]) * half[t]
+                if chord:
+                    speed[i] = min(speed[i], sc)
                 est[i] = nobs[t] >= 2
                 if est[i]:
                     pop_sum += speed[i]
                     pop_n += 1
-            pop = pop_sum / pop_n if pop_n > 0 else 0.0
+            if pop_n == 0:
+                pop = 0.0
+            elif pop_quantile < 0:
+                pop = pop_sum / pop_n
+            else:
+                pop = _quantile_est(speed, est, pop_n, pop_quantile)
             for i in range(nt):
                 t = active[i]
                 reach = gate_factor * max(speed[i], pop) if est[i] else first_speed
@@ -377,6 +441,12 @@ def link_color(frame, p1, p2, sv, origin, d1, d2, alt1, alt2, fps, memory, sv_me
                             else:
                                 a1[k], a2[k] = p1[r, k], p2[r, k]
                         _observe(t, f, a1, a2, dt[i], cen, ax, vel, omg, nobs, last)
+                        slot = hn[t] % K
+                        for k in range(3):
+                            hc[t, slot, k] = cen[t, k]
+                            hu[t, slot, k] = ax[t, k]
+                        hf[t, slot] = f
+                        hn[t] += 1
                         ln = _norm3(a2[0] - a1[0], a2[1] - a1[1], a2[2] - a1[2])
                         half[t] = (half[t] * nhalf[t] + ln / 2) / (nhalf[t] + 1)
                         nhalf[t] += 1
@@ -444,6 +514,11 @@ def link_color(frame, p1, p2, sv, origin, d1, d2, alt1, alt2, fps, memory, sv_me
             nobs[t] = 1
             last[t] = f
             last3[t] = f
+            for k in range(3):
+                hc[t, 0, k] = cen[t, k]
+                hu[t, 0, k] = ax[t, k]
+            hf[t, 0] = f
+            hn[t] = 1
             track[r] = t
             active[n_active] = t
             n_active += 1

@@ -121,6 +121,18 @@ class LinkParameters:
     pairing_pass : bool
         Run the pairing pass (with ``alternatives``); False: the other pairings only help tracks go on,
         and no row's reading changes.
+    speed_window : int
+        3D rows over which a slow track's speed is measured as a chord across a gap: a track missing its 3D
+        rod for more than one frame, with at least three 3D rows, whose chord endpoint speed (centre
+        displacement plus axis turn × ℓ/2 from the oldest to the newest of its last `speed_window` 3D rows,
+        over their time apart) is at most ``gate_min · fps`` (it moves less than the noise allowance per
+        frame) predicts its centre with the chord velocity and takes the smaller of the chord speed and the
+        two-point speed for its gate. The two-point velocity of such a rod is its rows' noise (a 1.6 mm
+        error makes 0.16 m/s), and a gap multiplies it. 2: the last two observations only (as before).
+    pop_quantile : float or None
+        Quantile of its colour's established tracks' endpoint speeds that floors a track's gate speed (so
+        a slow rod hit by a fast one is not lost); None: their mean, which a few fast tracks on ghost rows
+        pull up.
     """
 
     fps: float
@@ -138,6 +150,8 @@ class LinkParameters:
     repair_axis_weight: float = 2.0
     pairing_penalty: float = 1.5e-3
     pairing_pass: bool = True
+    speed_window: int = 5
+    pop_quantile: float | None = 0.4
 
     def __post_init__(self) -> None:
         def positive(name: str, allow_none: bool = False) -> None:
@@ -168,6 +182,13 @@ class LinkParameters:
         count("min_length", 1)
         count("single_view_memory", 0)
         count("repair_window", 2)
+        count("speed_window", 2)
+        q = self.pop_quantile
+        if q is not None:
+            if isinstance(q, bool) or not isinstance(q, int | float | np.integer | np.floating) or \
+                    not math.isfinite(q) or not 0 <= q <= 1:
+                raise LinkError(f"pop_quantile: must be a number in [0, 1] or None, got {q!r}")
+            object.__setattr__(self, "pop_quantile", float(q))
         if not isinstance(self.pairing_pass, bool):
             raise LinkError(f"pairing_pass: must be true or false, got {self.pairing_pass!r}")
         if not isinstance(self.repair, bool):
@@ -286,6 +307,37 @@ def _foot(q: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     return o + np.sum((q - o) * d, axis=-1, keepdims=True) * d
 
 
+def _quantile(x: np.ndarray, q: float) -> float:
+    """Linear-interpolation quantile q of x (as numpy's default), written out as the kernel computes it."""
+    xs = np.sort(x)
+    pos = q * (len(xs) - 1)
+    k = int(math.floor(pos))
+    if k >= len(xs) - 1:
+        return float(xs[-1])
+    return float(xs[k] + (pos - k) * (xs[k + 1] - xs[k]))
+
+
+def _chord_speed(T: np.ndarray, hc: np.ndarray, hu: np.ndarray, hf: np.ndarray, hn: np.ndarray, half: np.ndarray,
+                 fps: float) -> np.ndarray:
+    """Endpoint speed of tracks T from the oldest to the newest 3D row of their history rings, m/s (inf where
+    a track has fewer than two).
+    """
+    K = hc.shape[1]
+    n = hn[T]
+    new = (n - 1) % K
+    old = (n - np.minimum(n, K)) % K
+    out = np.full(len(T), np.inf)
+    ok = n >= 2
+    if ok.any():
+        t, a, b = T[ok], old[ok], new[ok]
+        dtc = (hf[t, b] - hf[t, a]) / fps
+        v = np.linalg.norm(hc[t, b] - hc[t, a], axis=1) / dtc
+        ua, ub = hu[t, a], hu[t, b]
+        ang = np.arctan2(np.linalg.norm(np.cross(ua, ub), axis=1), np.abs(np.sum(ua * ub, axis=1)))
+        out[ok] = v + ang / dtc * half[t]
+    return out
+
+
 def _assign(cost: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Hungarian assignment restricted to valid pairs: most links first, then least cost."""
     from scipy.optimize import linear_sum_assignment
@@ -344,6 +396,11 @@ def _link_color_numpy(frame: np.ndarray, p1: np.ndarray, p2: np.ndarray, sv: np.
     vel = np.zeros((n, 3))
     omg = np.zeros((n, 3))
     nobs = np.zeros(n, np.int64)
+    K = prm.speed_window
+    hc = np.zeros((n, K, 3))  # ring of each track's last K 3D rows: centre, axis, frame
+    hu = np.zeros((n, K, 3))
+    hf = np.zeros((n, K), np.int64)
+    hn = np.zeros(n, np.int64)
     n_tracks = 0
     active = np.zeros(0, np.int64)
     amb: list[tuple[int, int, int]] = []
@@ -369,13 +426,32 @@ def _link_color_numpy(frame: np.ndarray, p1: np.ndarray, p2: np.ndarray, sv: np.
         born: list[tuple[int, int]] = []  # (track, row of a rod that was close to it and starts a track)
         if len(T):
             dt = (f - last[T]) / fps
-            c = cen[T] + vel[T] * dt[:, None]
+            speed = np.linalg.norm(vel[T], axis=1) + np.linalg.norm(omg[T], axis=1) * half[T]
+            vp = vel[T]
+            if K > 2:
+                # a slow track over a gap: centre velocity and gate speed from the chord over its last
+                # speed_window 3D rows (the two-point ones are its rows' noise, times the frames missing)
+                sc = _chord_speed(T, hc, hu, hf, hn, half, fps)
+                chord = (hn[T] >= 3) & (f - last3[T] > 1) & (sc <= prm.gate_min * fps)
+                if chord.any():
+                    t = T[chord]
+                    b = (hn[t] - 1) % K
+                    a = (hn[t] - np.minimum(hn[t], K)) % K
+                    dtc = (hf[t, b] - hf[t, a]) / fps
+                    vp = vp.copy()
+                    vp[chord] = (hc[t, b] - hc[t, a]) / dtc[:, None]
+                    speed = np.where(chord, np.minimum(speed, sc), speed)
+            c = cen[T] + vp * dt[:, None]
             u = _rotate(ax[T], omg[T] * dt[:, None])
             q1 = c - half[T, None] * u
             q2 = c + half[T, None] * u
-            speed = np.linalg.norm(vel[T], axis=1) + np.linalg.norm(omg[T], axis=1) * half[T]
             est = nobs[T] >= 2
-            pop = speed[est].mean() if est.any() else 0.0
+            if not est.any():
+                pop = 0.0
+            elif prm.pop_quantile is None:
+                pop = speed[est].mean()
+            else:
+                pop = _quantile(speed[est], prm.pop_quantile)
             reach = np.where(est, prm.gate_factor * np.maximum(speed, pop), prm.first_speed)
             dtg = (f - last3[T]) / fps
             gate = prm.gate_min + reach * dtg
@@ -415,6 +491,11 @@ def _link_color_numpy(frame: np.ndarray, p1: np.ndarray, p2: np.ndarray, sv: np.
                 flip = np.sum((a2 - a1) * u[ti], axis=1) < 0
                 a1[flip], a2[flip] = a2[flip], a1[flip].copy()
                 _update(tr, f, a1, a2, dt[ti], cen, ax, vel, omg, nobs, last)
+                slot = hn[tr] % K
+                hc[tr, slot] = cen[tr]
+                hu[tr, slot] = ax[tr]
+                hf[tr, slot] = f
+                hn[tr] += 1
                 length = np.linalg.norm(a2 - a1, axis=1)
                 half[tr] = (half[tr] * nhalf[tr] + length / 2) / (nhalf[tr] + 1)
                 nhalf[tr] += 1
@@ -454,6 +535,10 @@ def _link_color_numpy(frame: np.ndarray, p1: np.ndarray, p2: np.ndarray, sv: np.
             nobs[ids] = 1
             last[ids] = f
             last3[ids] = f
+            hc[ids, 0] = cen[ids]
+            hu[ids, 0] = ax[ids]
+            hf[ids, 0] = f
+            hn[ids] = 1
             track[new] = ids
             active = np.concatenate([active, ids])
         amb += [(t, int(track[r]), f) for t, r in born]
@@ -926,7 +1011,8 @@ def link_rods(rods: Table, *, fps: float, memory: int = 5, max_speed: float | No
               repair: bool = True, repair_window: int = 4, repair_margin: float = 1e-3,
               repair_radius: float = 10e-3, repair_axis_weight: float = 2.0,
               alternatives: tuple[np.ndarray, np.ndarray] | None = None, pairing_penalty: float = 1.5e-3,
-              pairing_pass: bool = True, backend: str = "numba") -> tuple[Table, LinkSummary]:
+              pairing_pass: bool = True, speed_window: int = 5, pop_quantile: float | None = 0.4,
+              backend: str = "numba") -> tuple[Table, LinkSummary]:
     """Link reconstructed rods into tracks.
 
     Parameters
@@ -956,7 +1042,7 @@ def link_rods(rods: Table, *, fps: float, memory: int = 5, max_speed: float | No
         pairing pass chooses along every track which reading each row keeps (least prediction residuals
         plus `pairing_penalty` per other reading); a reading chosen replaces p1/p2 in the output
         (`LinkSummary.pairings_corrected` counts them).
-    pairing_penalty, pairing_pass : optional
+    pairing_penalty, pairing_pass, speed_window, pop_quantile : optional
         See `LinkParameters`.
     backend : {"numba", "numpy"}
         The frame-by-frame pass in the numba kernel or in the numpy/scipy reference.
@@ -981,7 +1067,7 @@ def link_rods(rods: Table, *, fps: float, memory: int = 5, max_speed: float | No
                          single_view_memory=single_view_memory, repair=repair, repair_window=repair_window,
                          repair_margin=repair_margin, repair_radius=repair_radius,
                          repair_axis_weight=repair_axis_weight, pairing_penalty=pairing_penalty,
-                         pairing_pass=pairing_pass)
+                         pairing_pass=pairing_pass, speed_window=speed_window, pop_quantile=pop_quantile)
     if backend not in ("numba", "numpy"):
         raise LinkError(f"backend: must be 'numba' or 'numpy', got {backend!r}")
     _check_rods(rods)
@@ -1055,7 +1141,8 @@ def _usable(sv: np.ndarray, origin: np.ndarray, d1: np.ndarray, d2: np.ndarray) 
 
 def _kernel_params(prm: LinkParameters) -> tuple:
     return (prm.fps, prm.memory, prm.single_view_memory, -1.0 if prm.max_speed is None else prm.max_speed,
-            prm.gate_min, prm.gate_factor, prm.first_speed, prm.repair_radius)
+            prm.gate_min, prm.gate_factor, prm.first_speed, prm.repair_radius, prm.speed_window,
+            -1.0 if prm.pop_quantile is None else prm.pop_quantile)
 
 
 def _flat_encounters(amb: np.ndarray, prm: LinkParameters) -> tuple[np.ndarray, ...]:
