@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("--truth", default=None, help="a DEM drop (rodtrack simulate) to link as well")
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5], help="observation seeds of the DEM drop")
     ap.add_argument("--dem-only", action="store_true", help="only the DEM drop (needs --truth)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[96, 400], help="rods per stand-in drop")
     ap.add_argument("--pairing-penalty", type=float, default=None, help="link_rods pairing_penalty, m")
     args = ap.parse_args()
     frames = 200 if args.quick else args.frames
@@ -77,7 +78,7 @@ def main() -> None:
         return
 
     rows = []
-    for n in (96, 400):
+    for n in args.sizes:
         states = make_drop(experiment(n), n_frames=frames, seed=1)
         for missing in (0.0, 0.05):
             rods, _ = observe(states, lengths, noise=0.3e-3, drop=missing, seed=2)
