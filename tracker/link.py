@@ -150,8 +150,8 @@ class LinkParameters:
     repair_axis_weight: float = 2.0
     pairing_penalty: float = 1.5e-3
     pairing_pass: bool = True
-    speed_window: int = 5
-    pop_quantile: float | None = 0.4
+    speed_window: int = 2
+    pop_quantile: float | None = None
 
     def __post_init__(self) -> None:
         def positive(name: str, allow_none: bool = False) -> None:
@@ -1011,7 +1011,7 @@ def link_rods(rods: Table, *, fps: float, memory: int = 5, max_speed: float | No
               repair: bool = True, repair_window: int = 4, repair_margin: float = 1e-3,
               repair_radius: float = 10e-3, repair_axis_weight: float = 2.0,
               alternatives: tuple[np.ndarray, np.ndarray] | None = None, pairing_penalty: float = 1.5e-3,
-              pairing_pass: bool = True, speed_window: int = 5, pop_quantile: float | None = 0.4,
+              pairing_pass: bool = True, speed_window: int = 2, pop_quantile: float | None = None,
               backend: str = "numba") -> tuple[Table, LinkSummary]:
     """Link reconstructed rods into tracks.
 
@@ -1205,6 +1205,10 @@ def _summarise(frame, particle, is3d, stubs, swaps, seconds, corrected=0) -> Lin
 #: scale with its speed) and lets it jump from rod to rod: on the full drop's detected rods the cap takes the
 #: identity switches from 461 to 280 and the velocity error from 428 % to 239 % (docs/tracking.md).
 STAGE_MAX_SPEED = 1.5
+# the stage's gates for slow, noisy tracks when the other endpoint pairings are offered (docs/tracking.md,
+# "Gates on slow, noisy tracks"): without them the mean speed floor is what bridges a wrongly paired run
+STAGE_SPEED_WINDOW = 5
+STAGE_POP_QUANTILE = 0.4
 
 
 def track_experiment(path: str | os.PathLike, *, memory: int = 30, max_speed: float | None = STAGE_MAX_SPEED,
@@ -1224,7 +1228,10 @@ def track_experiment(path: str | os.PathLike, *, memory: int = 30, max_speed: fl
     memory, max_speed : optional
         See `link_rods`. The stage's memory is 30 frames (`link_rods`: 5): detected rods drop out of
         reconstruction for runs of frames far longer than 5; its gates are capped at `STAGE_MAX_SPEED`
-        (`link_rods`: no cap; None here: no cap) (docs/tracking.md).
+        (`link_rods`: no cap; None here: no cap) (docs/tracking.md). Where the other endpoint pairings are
+        offered the stage also gates slow tracks with ``speed_window=STAGE_SPEED_WINDOW`` (5) and
+        ``pop_quantile=STAGE_POP_QUANTILE`` (0.4) (`link_rods`: 2 and the mean); without them the mean speed
+        floor is what bridges a wrongly paired run (docs/tracking.md).
     min_length : int, optional
         Shortest track kept, in 3D rods; None: the default of `link_rods` (3).
     force : bool
@@ -1286,7 +1293,9 @@ def track_experiment(path: str | os.PathLike, *, memory: int = 30, max_speed: fl
             alternatives = pairing_alternatives(rods, dets, rig)
     linked, summary = link_rods(rods, fps=float(fps), memory=memory, max_speed=max_speed,
                                 min_length=3 if min_length is None else min_length, rays=rays,
-                                alternatives=alternatives, pairing_pass=bool(correct_pairings))
+                                alternatives=alternatives, pairing_pass=bool(correct_pairings),
+                                **({} if alternatives is None else {"speed_window": STAGE_SPEED_WINDOW,
+                                                                   "pop_quantile": STAGE_POP_QUANTILE}))
     linked.attrs["link_single_view_rays"] = rays is not None
     linked.attrs["link_pairing_alternatives"] = alternatives is not None
     store.write_tables(p, {"rods": linked}, force=force)

@@ -270,3 +270,21 @@ def test_mixture_drop_other_pairing(mixture_drop, missing, idf1_min):
     assert m.id_switches == 0 and summary.n_tracks == 96
     assert m.idf1 >= idf1_min and m.idf1 > m0.idf1 and summary.pairings_corrected > 50
     assert continuous_order(linked)
+
+
+@pytest.mark.parametrize("missing", [0.0, 0.05])
+def test_stage_gates_keep_the_targets_with_the_other_pairings(mixture_drop, dense_drop, missing):
+    # the stage's slow-track gates (chord over gaps, 0.4 quantile speed floor), which it uses where it
+    # offers the other endpoint pairings: the mixture and the dense box keep their identities
+    from tracker.link import STAGE_POP_QUANTILE, STAGE_SPEED_WINDOW
+
+    rig = make_rig()
+    kw = {"speed_window": STAGE_SPEED_WINDOW, "pop_quantile": STAGE_POP_QUANTILE}
+    _, states = mixture_drop
+    rods, dets = observe_stereo(states, LENGTHS, rig=rig, px_noise=3.0, drop=missing, seed=5)
+    linked, summary = link_rods(rods, fps=FPS, alternatives=pairing_alternatives(rods, dets, rig), **kw)
+    assert tracking_metrics(linked, states, LENGTHS).id_switches == 0 and summary.n_tracks == 96
+    _, states = dense_drop
+    rods, dets = observe_stereo(states, LENGTHS, rig=rig, px_noise=3.0, drop=missing, seed=3)
+    linked, summary = link_rods(rods, fps=FPS, alternatives=pairing_alternatives(rods, dets, rig), **kw)
+    assert tracking_metrics(linked, states, LENGTHS).id_switches <= 2 and summary.n_tracks == 32

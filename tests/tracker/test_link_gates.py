@@ -4,7 +4,9 @@ A rod at rest observed with row errors of ~1 mm has a two-point velocity of ~0.1
 frames turns into a prediction 10–20 mm off and a gate of ~50 mm, wide enough to take a ghost or another rod
 of its colour. `LinkParameters.speed_window` (chord over the last 3D rows) and `pop_quantile` (the colour's
 speed floor as a quantile, not the mean that a few fast ghost tracks pull up) are checked here on
-constructed cases, and the numba kernel against the numpy reference where both matter.
+constructed cases, and the numba kernel against the numpy reference where both matter. `link_rods` keeps
+the previous gates by default (2, the mean); the stage (`track_experiment`) uses these where it offers the
+other endpoint pairings; the DEM drops with those settings are in test_link_dem.py.
 """
 
 import numpy as np
@@ -12,7 +14,7 @@ import pytest
 
 from tests.tracker.link_standin import make_drop, observe, rod_lengths
 from tracker.config import mixture
-from tracker.link import LinkError, LinkParameters, _quantile, link_rods
+from tracker.link import STAGE_POP_QUANTILE, STAGE_SPEED_WINDOW, LinkError, LinkParameters, _quantile, link_rods
 from tracker.store import Table
 
 FPS = 100.0
@@ -47,7 +49,7 @@ def test_slow_track_over_a_gap_is_not_carried_onto_a_rod_30_mm_away(backend):
     old, _ = link_rods(rods, fps=FPS, memory=15, min_length=1, speed_window=2, backend=backend)
     assert np.all(old["particle"][other] == old["particle"][0])
     # chord over the last 5 rows: 0.02 m/s, prediction 2 mm off, gate 8.6 mm -> a new track
-    new, summary = link_rods(rods, fps=FPS, memory=15, min_length=1, backend=backend)
+    new, summary = link_rods(rods, fps=FPS, memory=15, min_length=1, speed_window=5, backend=backend)
     assert np.all(new["particle"][other] != new["particle"][0]) and summary.n_tracks == 2
     assert np.all(new["particle"][~other] == new["particle"][0])
 
@@ -69,7 +71,7 @@ def test_speed_floor_is_a_quantile_not_the_mean(backend):
     first0 = int(np.flatnonzero(np.all(rods["p1"] == [-0.005, 0, 0], axis=1))[0])
     mean, _ = link_rods(rods, fps=FPS, memory=6, min_length=1, pop_quantile=None, backend=backend)
     assert mean["particle"][last] == mean["particle"][first0]
-    q, _ = link_rods(rods, fps=FPS, memory=6, min_length=1, backend=backend)
+    q, _ = link_rods(rods, fps=FPS, memory=6, min_length=1, pop_quantile=0.4, backend=backend)
     assert q["particle"][last] != q["particle"][first0]
 
 
@@ -97,12 +99,13 @@ def test_numba_kernel_matches_numpy_with_chord_gates_on_a_slow_noisy_drop(coolin
     # the cooling phase (rods at ~1-2 cm/s) with 1 mm row noise and 30 % of the rods missing: the chord
     # branch decides there (the ids differ from speed_window=2), and both backends take the same decisions
     rods, _ = observe(cooling, LENGTHS, noise=1e-3, drop=0.30, seed=7)
-    a, sa = link_rods(rods, fps=FPS, memory=15, backend="numba")
-    b, sb = link_rods(rods, fps=FPS, memory=15, backend="numpy")
+    kw = {"memory": 15, "speed_window": STAGE_SPEED_WINDOW, "pop_quantile": STAGE_POP_QUANTILE}
+    a, sa = link_rods(rods, fps=FPS, **kw, backend="numba")
+    b, sb = link_rods(rods, fps=FPS, **kw, backend="numpy")
     np.testing.assert_array_equal(a["particle"], b["particle"])
     np.testing.assert_array_equal(a["p1"], b["p1"])
     assert sa.gaps_closed == sb.gaps_closed and sa.swaps_repaired == sb.swaps_repaired
-    two, _ = link_rods(rods, fps=FPS, memory=15, speed_window=2, backend="numba")
+    two, _ = link_rods(rods, fps=FPS, memory=15, pop_quantile=STAGE_POP_QUANTILE, backend="numba")
     assert np.any(two["particle"] != a["particle"])
 
 
