@@ -30,7 +30,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from tests.tracker.link_standin import make_drop, make_rig, observe, observe_stereo, rod_lengths  # noqa: E402
 from tracker.config import Group, mixture  # noqa: E402
 from tracker.evaluate import rod_distance, tracking_metrics, truth_endpoints  # noqa: E402
-from tracker.link import link_rods, pairing_alternatives  # noqa: E402
+from tracker.link import STAGE_POP_QUANTILE, STAGE_SPEED_WINDOW, link_rods, pairing_alternatives  # noqa: E402
 
 
 def experiment(n_tracked: int):
@@ -85,21 +85,26 @@ def main() -> None:
             t_nb, (linked, summary) = best_of(lambda: link_rods(rods, fps=100.0), repeats)  # noqa: B023
             t_norep, _ = best_of(lambda: link_rods(rods, fps=100.0, repair=False), repeats)  # noqa: B023
             t_np, (ref, _) = best_of(lambda: link_rods(rods, fps=100.0, backend="numpy"), 1)  # noqa: B023
+            # the stage's gates for slow tracks (track_experiment, where it offers the other pairings)
+            t_sg, (lsg, _) = best_of(lambda: link_rods(rods, fps=100.0, speed_window=STAGE_SPEED_WINDOW,  # noqa: B023
+                                                       pop_quantile=STAGE_POP_QUANTILE), repeats)
+            msg = tracking_metrics(lsg, states, lengths)
             m = tracking_metrics(linked, states, lengths)
             same = bool(np.array_equal(ref["particle"], linked["particle"]))
             rows.append((n, missing, 1e3 * t_nb / frames, 1e3 * (t_nb - t_norep) / frames, 1e3 * t_np / frames,
-                         t_np / t_nb, m.idf1, m.id_switches, summary.n_tracks, summary.swaps_repaired, same))
+                         t_np / t_nb, m.idf1, m.id_switches, summary.n_tracks, summary.swaps_repaired, same,
+                         1e3 * t_sg / frames, msg.id_switches))
 
     print(f"link benchmark: {frames} frames at 100 fps, 0.3 mm endpoint noise, stand-in drops "
           f"(tests/tracker/link_standin.py); {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cores, best of {repeats}")
     head = ("rods", "missing", "ms/frame", "repair ms/frame", "numpy ref ms/frame", "speed-up", "IDF1",
-            "switches", "tracks", "repairs", "same as ref")
+            "switches", "tracks", "repairs", "same as ref", "stage gates ms/frame", "stage gates switches")
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join("---" for _ in head) + "|")
-    for n, miss, t, rep, tn, ratio, idf1, sw, nt, nrep, same in rows:
+    for n, miss, t, rep, tn, ratio, idf1, sw, nt, nrep, same, tsg, swsg in rows:
         print(f"| {n} | {miss:.0%} | {t:.3f} | {rep:.3f} | {tn:.2f} | {ratio:.0f}× | {idf1:.4f} | {sw} | {nt} | "
-              f"{nrep} | {'yes' if same else 'NO'} |")
+              f"{nrep} | {'yes' if same else 'NO'} | {tsg:.3f} | {swsg} |")
     print("IDF1 against all truth rows (missing rods count as misses: at 5 % the cap is 0.974).")
     if args.truth:
         dem_table(args.truth, repeats, args.seeds, args.pairing_penalty)
