@@ -312,32 +312,23 @@ def test_a_far_link_across_a_gap_is_cut_off_on_a_slow_noisy_rod():
     np.testing.assert_allclose(f.velocity[-1], fast, atol=0.01)
 
 
-def test_a_wandering_error_three_times_the_rods_speed_is_left_out():
-    """Frames 70–75 drift 2 mm off and back at 67 mm/s (an end placed wrong over a few frames, growing and
-    shrinking), on a rod at 22 mm/s: no step is a jump; the fit follows it with three kinks (0.065 m/s off)
-    when excursions must be 4 times the rod's speed (the default before), and at 2.5 (the default) the
-    excursion is found and its frames left out: no kink, the velocity right everywhere."""
+@pytest.mark.parametrize(("first", "last", "left_out", "before"),
+                         [(69, 76, range(69, 77), {"excursion_ratio": 4.0}),
+                          (67, 77, range(67, 77), {"excursion_frames": 8})],
+                         ids=["three-times-the-speed", "over-ten-frames"])
+def test_a_wandering_error_is_left_out(first, last, left_out, before):
+    """Frames `first`–`last` drift off and back at 67 mm/s (an end placed wrong over a few frames, growing and
+    shrinking; 2 mm off at the middle of 7 frames, 3.35 mm of 10), on a rod at 22 mm/s: no step is a jump. The
+    fit follows it with three kinks (0.065 m/s off) under the defaults before — excursions 4 times the rod's
+    speed, kinks at most 8 frames apart — and with `excursion_ratio` 2.5 and `excursion_frames` 12 (the
+    defaults) the excursion is found and its frames left out: no kink, the velocity right everywhere."""
     frames, p1, p2, vel = slow_rod(seed=8)
     k = np.arange(len(frames))
-    off = np.outer(np.clip(np.minimum(k - 69, 76 - k), 0, None) * 0.67e-3, [0.0, 1.0, 0.0])
-    before = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(excursion_ratio=4.0))
-    assert len(before.kink_frames) == 3 and np.max(np.linalg.norm(before.velocity - vel, axis=1)) > 0.05
+    off = np.outer(np.clip(np.minimum(k - first, last - k), 0, None) * 0.67e-3, [0.0, 1.0, 0.0])
+    old = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(**before))
+    assert len(old.kink_frames) == 3 and np.max(np.linalg.norm(old.velocity - vel, axis=1)) > 0.05
     f = fit_track(frames, p1 + off, p2 + off, fps=FPS)
-    assert len(f.kink_frames) == 0 and set(np.flatnonzero(~f.observed)) == set(range(69, 77))
-    assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
-
-
-def test_a_wandering_error_over_ten_frames_is_left_out():
-    """The same drift over 10 frames (kinks at 67, 72 and 77, 3.35 mm off at its middle): kinks 10 frames apart
-    are an excursion with `excursion_frames` 12 (the default), not with 8 (the default before), which left
-    the three kinks and 0.065 m/s of velocity error."""
-    frames, p1, p2, vel = slow_rod(seed=8)
-    k = np.arange(len(frames))
-    off = np.outer(np.clip(np.minimum(k - 67, 77 - k), 0, None) * 0.67e-3, [0.0, 1.0, 0.0])
-    before = fit_track(frames, p1 + off, p2 + off, fps=FPS, params=FitParams(excursion_frames=8))
-    assert len(before.kink_frames) == 3 and np.max(np.linalg.norm(before.velocity - vel, axis=1)) > 0.05
-    f = fit_track(frames, p1 + off, p2 + off, fps=FPS)
-    assert len(f.kink_frames) == 0 and set(np.flatnonzero(~f.observed)) == set(range(67, 77))
+    assert len(f.kink_frames) == 0 and set(np.flatnonzero(~f.observed)) == set(left_out)
     assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
 
 
