@@ -334,13 +334,7 @@ class StereoMatcher:
         hi, hj = ii[hp], jj[hp]
         # ---- the best hypothesis of each pair
         pairs, pinv = np.unique(hp, return_inverse=True)
-        npairs = len(pairs)
-        best = np.full(npairs, -1, dtype=np.int64)
-        if len(hp):
-            order = np.lexsort((cost, pinv))
-            first = np.ones(len(order), dtype=bool)
-            first[1:] = pinv[order][1:] != pinv[order][:-1]
-            best[pinv[order][first]] = order[first]
+        best = _cheapest_per_key(pinv, cost)  # pinv holds every pair: one hypothesis index per pair
         ei, ej = ii[pairs], jj[pairs]
         chosen = self._assign(ei, ej, best, cost, hi, hj, hp, pinv, X, col1, n1, n2, prev, joint)
         one = np.zeros(len(hi), dtype=bool)
@@ -366,11 +360,10 @@ class StereoMatcher:
             off = np.nanmin(np.abs(L[:, None] / ell - 1.0), axis=1) > self.options.one_end_tolerance
         if off.any():
             k = chosen[off]
-            ci, cj, cs, cX, cost = self._one_end_candidates(hi[k], hj[k], col1, und1, und2)
-            if len(ci):
-                pick = _best_per_pair(ci, cj, cost)
-                row = {(a, b): h for a, b, h in zip(hi[k], hj[k], k, strict=True)}
-                h = np.array([row[(a, b)] for a, b in zip(ci[pick], cj[pick], strict=True)], dtype=np.int64)
+            src, cs, cX, cost = self._one_end_candidates(hi[k], hj[k], col1, und1, und2)
+            if len(src):
+                pick = _cheapest_per_key(src, cost)
+                h = k[src[pick]]
                 X[h], hs[h], one[h] = cX[pick], cs[pick], True
         # rods left unmatched
         left1 = ok1.copy()
@@ -379,9 +372,10 @@ class StereoMatcher:
         left2[hj[chosen]] = False
         r1, r2 = np.flatnonzero(left1), np.flatnonzero(left2)
         a, b = np.nonzero(col1[r1][:, None] == col2[r2][None, :])
-        ci, cj, cs, cX, cost = self._one_end_candidates(r1[a], r2[b], col1, und1, und2)
-        if len(ci):
-            cand = _best_per_pair(ci, cj, cost)
+        src, cs, cX, cost = self._one_end_candidates(r1[a], r2[b], col1, und1, und2)
+        if len(src):
+            ci, cj = r1[a][src], r2[b][src]
+            cand = _cheapest_per_key(src, cost)
             pick = cand[self._lsa(np.arange(len(cand)), ci[cand], cj[cand], np.arange(len(cand)), cost[cand])]
             chosen = np.concatenate([chosen, len(hi) + np.arange(len(pick))])
             hi, hj = np.concatenate([hi, ci[pick]]), np.concatenate([hj, cj[pick]])
@@ -395,8 +389,9 @@ class StereoMatcher:
 
         Returns
         -------
-        i, j : (m,) int ndarray
-            The pair of each candidate that passed (a pair may have up to four: anchors × far ends).
+        src : (m,) int ndarray
+            The pair (index into `i`, `j`) of each candidate that passed (a pair may have up to four: anchors ×
+            far ends).
         swapped : (m,) bool ndarray
             Camera 2's endpoint pairing (as in `FrameMatch`).
         X : (m, 2, 3) float ndarray
@@ -417,28 +412,27 @@ class StereoMatcher:
         ``length_weight · |L/ℓ − 1| + one_end_cost``.
         """
         opt = self.options
-        none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool), np.zeros((0, 2, 3)),
-                np.zeros(0))
+        none = (np.zeros(0, np.int64), np.zeros(0, bool), np.zeros((0, 2, 3)), np.zeros(0))
         if len(i) == 0:
             return none
         ea = np.tile([0, 0, 1, 1], len(i))
         eb = np.tile([0, 1, 0, 1], len(i))
-        i, j = np.repeat(i, 4), np.repeat(j, 4)
+        src = np.repeat(np.arange(len(i)), 4)
+        i, j = i[src], j[src]
         x1a, x1f = und1[i, ea], und1[i, 1 - ea]
         x2a, x2f = und2[j, eb], und2[j, 1 - eb]
         keep = epipolar_distance(self.F, x1a, x2a) <= opt.gate_px
         if not keep.any():
             return none
-        i, j, ea, eb, x1a, x1f, x2a, x2f = (v[keep] for v in (i, j, ea, eb, x1a, x1f, x2a, x2f))
+        src, i, ea, eb, x1a, x1f, x2a, x2f = (v[keep] for v in (src, i, ea, eb, x1a, x1f, x2a, x2f))
         A, res = triangulate_ideal(self.P[0], self.P[1], x1a, x2a)
         anchor_err = np.sqrt((res ** 2).sum(axis=(1, 2)))
         h = lambda x: np.concatenate([x, np.ones((len(x), 1))], axis=1)  # noqa: E731
         planes = [np.cross(h(x1a), h(x1f)) @ self.P[0], np.cross(h(x2a), h(x2f)) @ self.P[1]]  # (m, 4) each
         far, sin = [], []
         for c, xf in ((0, x1f), (1, x2f)):
-            M, m4 = self.P[c][:, :3], self.P[c][:, 3]
-            centre = -np.linalg.solve(M, m4)
-            ray = np.linalg.solve(M, h(xf).T).T  # (m, 3)
+            centre = self.cams[c].center
+            ray = np.linalg.solve(self.P[c][:, :3], h(xf).T).T  # (m, 3)
             n, d0 = planes[1 - c][:, :3], planes[1 - c][:, 3]
             nr = np.einsum("mk,mk->m", n, ray)
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -462,7 +456,7 @@ class StereoMatcher:
             return none
         X = np.where((ea == 0)[:, None, None], np.stack([A, Xf], axis=1), np.stack([Xf, A], axis=1))
         cost = anchor_err + opt.length_weight * rel[rows, good] + opt.one_end_cost
-        return i[ok], j[ok], (ea != eb)[ok], X[ok], cost[ok]
+        return src[ok], (ea != eb)[ok], X[ok], cost[ok]
 
     # ---- assignment ---------------------------------------------------------------------------------
     def _assign(self, ei, ej, best, cost, hi, hj, hp, pinv, X, col1, n1, n2, prev, joint) -> np.ndarray:
@@ -611,9 +605,8 @@ class StereoMatcher:
 _SIN_10 = float(np.sin(np.radians(10.0)))  # one-end matches: least angle of a far ray to the other view's plane
 
 
-def _best_per_pair(i: np.ndarray, j: np.ndarray, cost: np.ndarray) -> np.ndarray:
-    """Index of the cheapest candidate of each (i, j) pair."""
-    key = i * (int(j.max()) + 1) + j
+def _cheapest_per_key(key: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """Index of the cheapest entry of each distinct `key`, in the order of the keys."""
     order = np.lexsort((cost, key))
     first = np.ones(len(order), dtype=bool)
     first[1:] = key[order][1:] != key[order][:-1]
