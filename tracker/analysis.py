@@ -71,7 +71,8 @@ FIT_KINDS = ("total", "trans", "rot")
 _KINDS = DOF_KINDS + PARTICLE_KINDS
 
 T_MIN = 0.2
-# measured tracks with fitted rows for this long or less (s) are left out of the analysis (`analyze_file`)
+# measured tracks seen (/rods rows with 3D endpoints) for this long or less (s) are left out of the analysis
+# (`analyze_file`)
 MIN_TRACK_TIME = 0.1
 
 
@@ -1172,9 +1173,15 @@ def _mode_per_particle(particle: np.ndarray, value: np.ndarray) -> dict[int, int
     return {int(p): int(v) for p, v in pairs[first]}
 
 
-def measured_rodtypes(path, experiment: Experiment, particles: np.ndarray) -> dict[int, int]:
+def measured_rodtypes(path, experiment: Experiment, particles: np.ndarray, *, rods: Table | None = None
+                      ) -> dict[int, int]:
     """Rod type of each track: the most frequent known ``rodtype`` of its ``/rods`` rows, else the type of
     its colour (palette or composition, when the colour holds one type only).
+
+    Parameters
+    ----------
+    rods : Table, optional
+        ``/rods`` (particle, rodtype, color) already read from `path`.
 
     Returns
     -------
@@ -1184,9 +1191,10 @@ def measured_rodtypes(path, experiment: Experiment, particles: np.ndarray) -> di
     from tracker import store
 
     out: dict[int, int] = {}
-    if not store.has_group(path, "rods"):
-        return out
-    rods = store.read_table(path, "rods", columns=["particle", "rodtype", "color"])
+    if rods is None:
+        if not store.has_group(path, "rods"):
+            return out
+        rods = store.read_table(path, "rods", columns=["particle", "rodtype", "color"])
     sel = rods["particle"] >= 0
     known = sel & (rods["rodtype"] >= 1) & (rods["rodtype"] <= len(experiment.rod_types))
     out.update(_mode_per_particle(rods["particle"][known], rods["rodtype"][known]))
@@ -1204,16 +1212,14 @@ def measured_rodtypes(path, experiment: Experiment, particles: np.ndarray) -> di
     return {p: r for p, r in out.items() if p in wanted}
 
 
-def _measured_rows(path, ids: np.ndarray, n_fit: np.ndarray) -> np.ndarray:
-    """Rows of each track (sorted `ids`) that were measured: its ``/rods`` rows with 3D endpoints; the fitted
-    rows `n_fit` where the file has no ``/rods``. Fitted rows alone also count the frames interpolated across
-    gaps, which would let a ghost seen in a few frames far apart pass as a long track.
+def _measured_rows(rods: Table | None, ids: np.ndarray, n_fit: np.ndarray) -> np.ndarray:
+    """Rows of each track (sorted `ids`) that were measured: its `rods` rows (``/rods``) with 3D endpoints;
+    the fitted rows `n_fit` where the file has no ``/rods`` (`rods` None). Fitted rows alone also count the
+    frames interpolated across gaps, which would let a ghost seen in a few frames far apart pass as a long
+    track.
     """
-    from tracker import store
-
-    if not store.has_group(path, "rods"):
+    if rods is None:
         return n_fit
-    rods = store.read_table(path, "rods", columns=["particle", "p1"])
     seen = rods["particle"][(rods["particle"] >= 0) & np.all(np.isfinite(rods["p1"]), axis=1)]
     pid, cnt = np.unique(seen, return_counts=True)
     out = np.zeros(len(ids), dtype=np.int64)
@@ -1287,13 +1293,15 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
         fit = store.read_table(path, "fit")
         _check(isinstance(min_track_time, int | float) and math.isfinite(min_track_time) and min_track_time >= 0,
                "min_track_time", "must be a finite number >= 0")
+        rods = store.read_table(path, "rods", columns=["particle", "rodtype", "color", "p1"]) \
+            if store.has_group(path, "rods") else None
         ids, n_rows = np.unique(fit["particle"], return_counts=True)
-        n_seen = _measured_rows(path, ids, n_rows)
+        n_seen = _measured_rows(rods, ids, n_rows)
         short = ids[n_seen / exp.fps <= min_track_time] if min_track_time > 0 else ids[:0]
         if len(short):
             gone = np.isin(fit["particle"], short)
             fit = fit.select(~gone)
-        types = measured_rodtypes(path, exp, fit["particle"])
+        types = measured_rodtypes(path, exp, fit["particle"], rods=rods)
         rt = np.array([types.get(int(p), 0) for p in fit["particle"]], dtype=np.int16)
         cols = dict(fit.columns)
         cols["rodtype"] = rt

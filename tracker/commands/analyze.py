@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     p.add_argument("--bin-width", type=float, default=0.5, metavar="S", help="time bins of the collision frequency, s")
     p.add_argument("--min-track-time", type=float, default=0.1, metavar="S",
-                   help="leave out measured tracks with fitted rows for S seconds or less (mostly ghosts: wrong stereo "
+                   help="leave out measured tracks seen (3D rods) for S seconds or less (mostly ghosts: wrong stereo "
                         "pairs followed for a few frames); 0: keep all")
 
 

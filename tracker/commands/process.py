@@ -96,7 +96,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     g.add_argument("--bin-width", type=float, default=0.5, metavar="S", help="time bins of the collision frequency, s")
     g.add_argument("--min-track-time", type=float, default=0.1, metavar="S",
-                   help="leave out measured tracks with fitted rows for S seconds or less (mostly ghosts); 0: keep all")
+                   help="leave out measured tracks seen (3D rods) for S seconds or less (mostly ghosts); 0: keep all")
 
 
 def _image_size(text: str | None) -> tuple[int, int] | None:
