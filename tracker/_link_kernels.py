@@ -202,9 +202,9 @@ def _observe(t, f, a1, a2, dt, cen, ax, vel, omg, nobs, last):
 
 
 @njit(cache=True)
-def _chord_speed(t, hc, hu, hf, hn, half, fps):
-    """Endpoint speed of track t from the oldest to the newest 3D row of its history ring (hn[t] >= 2), as
-    tracker.link._chord_speed.
+def _chord(t, hc, hu, hf, hn, half, fps):
+    """Chord of track t from the oldest to the newest 3D row of its history ring (hn[t] >= 2), as
+    tracker.link._chord: endpoint speed and centre velocity (vx, vy, vz).
     """
     K = hc.shape[1]
     n = hn[t]
@@ -216,7 +216,8 @@ def _chord_speed(t, hc, hu, hf, hn, half, fps):
     bx, by, bz = hu[t, b, 0], hu[t, b, 1], hu[t, b, 2]
     cr = _norm3(ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)
     ang = np.arctan2(cr, abs(ax * bx + ay * by + az * bz))
-    return v + ang / dtc * half[t]
+    return (v + ang / dtc * half[t], (hc[t, b, 0] - hc[t, a, 0]) / dtc, (hc[t, b, 1] - hc[t, a, 1]) / dtc,
+            (hc[t, b, 2] - hc[t, a, 2]) / dtc)
 
 
 @njit(cache=True)
@@ -288,6 +289,7 @@ def link_color(frame, p1, p2, sv, origin, d1, d2, alt1, alt2, fps, memory, sv_me
     rows3 = np.empty(n, np.int64)
     rows_sv = np.empty(n, np.int64)
     tmp = np.empty(3)
+    vp = np.empty(3)  # a track's predicting velocity: its two-point one, or its chord's
     a1 = np.empty(3)
     a2 = np.empty(3)
     r0 = 0
@@ -338,23 +340,16 @@ def link_color(frame, p1, p2, sv, origin, d1, d2, alt1, alt2, fps, memory, sv_me
                 # speed_window 3D rows (the two-point ones are its rows' noise, times the frames missing)
                 chord = K > 2 and hn[t] >= 3 and f - last3[t] > 1
                 sc = 0.0
+                vp[0], vp[1], vp[2] = vel[t, 0], vel[t, 1], vel[t, 2]
                 if chord:
-                    sc = _chord_speed(t, hc, hu, hf, hn, half, fps)
+                    sc, vx, vy, vz = _chord(t, hc, hu, hf, hn, half, fps)
                     chord = sc <= gate_min * fps
-                if chord:
-                    nn = hn[t]
-                    b = (nn - 1) % K
-                    a0 = (nn - min(nn, K)) % K
-                    dtc = (hf[t, b] - hf[t, a0]) / fps
-                    for k in range(3):
-                        c = cen[t, k] + (hc[t, b, k] - hc[t, a0, k]) / dtc * dt[i]
-                        q1[i, k] = c - half[t] * up[i, k]
-                        q2[i, k] = c + half[t] * up[i, k]
-                else:
-                    for k in range(3):
-                        c = cen[t, k] + vel[t, k] * dt[i]
-                        q1[i, k] = c - half[t] * up[i, k]
-                        q2[i, k] = c + half[t] * up[i, k]
+                    if chord:
+                        vp[0], vp[1], vp[2] = vx, vy, vz
+                for k in range(3):
+                    c = cen[t, k] + vp[k] * dt[i]
+                    q1[i, k] = c - half[t] * up[i, k]
+                    q2[i, k] = c + half[t] * up[i, k]
                 speed[i] = _norm3(vel[t, 0], vel[t, 1], vel[t, 2]) + _norm3(omg[t, 0], omg[t, 1], omg[t, 2]) * half[t]
                 if chord:
                     speed[i] = min(speed[i], sc)

@@ -317,25 +317,27 @@ def _quantile(x: np.ndarray, q: float) -> float:
     return float(xs[k] + (pos - k) * (xs[k + 1] - xs[k]))
 
 
-def _chord_speed(T: np.ndarray, hc: np.ndarray, hu: np.ndarray, hf: np.ndarray, hn: np.ndarray, half: np.ndarray,
-                 fps: float) -> np.ndarray:
-    """Endpoint speed of tracks T from the oldest to the newest 3D row of their history rings, m/s (inf where
-    a track has fewer than two).
+def _chord(T: np.ndarray, hc: np.ndarray, hu: np.ndarray, hf: np.ndarray, hn: np.ndarray, half: np.ndarray,
+           fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Chord of tracks T from the oldest to the newest 3D row of their history rings: endpoint speed, m/s
+    (inf where a track has fewer than two), and centre velocity (T, 3), m/s (NaN there).
     """
     K = hc.shape[1]
     n = hn[T]
     new = (n - 1) % K
     old = (n - np.minimum(n, K)) % K
-    out = np.full(len(T), np.inf)
+    speed = np.full(len(T), np.inf)
+    vel = np.full((len(T), 3), np.nan)
     ok = n >= 2
     if ok.any():
         t, a, b = T[ok], old[ok], new[ok]
         dtc = (hf[t, b] - hf[t, a]) / fps
+        vel[ok] = (hc[t, b] - hc[t, a]) / dtc[:, None]
         v = np.linalg.norm(hc[t, b] - hc[t, a], axis=1) / dtc
         ua, ub = hu[t, a], hu[t, b]
         ang = np.arctan2(np.linalg.norm(np.cross(ua, ub), axis=1), np.abs(np.sum(ua * ub, axis=1)))
-        out[ok] = v + ang / dtc * half[t]
-    return out
+        speed[ok] = v + ang / dtc * half[t]
+    return speed, vel
 
 
 def _assign(cost: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -431,15 +433,10 @@ def _link_color_numpy(frame: np.ndarray, p1: np.ndarray, p2: np.ndarray, sv: np.
             if K > 2:
                 # a slow track over a gap: centre velocity and gate speed from the chord over its last
                 # speed_window 3D rows (the two-point ones are its rows' noise, times the frames missing)
-                sc = _chord_speed(T, hc, hu, hf, hn, half, fps)
+                sc, vc = _chord(T, hc, hu, hf, hn, half, fps)
                 chord = (hn[T] >= 3) & (f - last3[T] > 1) & (sc <= prm.gate_min * fps)
                 if chord.any():
-                    t = T[chord]
-                    b = (hn[t] - 1) % K
-                    a = (hn[t] - np.minimum(hn[t], K)) % K
-                    dtc = (hf[t, b] - hf[t, a]) / fps
-                    vp = vp.copy()
-                    vp[chord] = (hc[t, b] - hc[t, a]) / dtc[:, None]
+                    vp = np.where(chord[:, None], vc, vp)
                     speed = np.where(chord, np.minimum(speed, sc), speed)
             c = cen[T] + vp * dt[:, None]
             u = _rotate(ax[T], omg[T] * dt[:, None])
