@@ -34,7 +34,7 @@ import math
 import os
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -56,6 +56,7 @@ __all__ = [
     "fit_file",
     "fit_rods",
     "fit_track",
+    "length_noise_scale",
     "moving_average",
     "residual_noise_scale",
     "track_data",
@@ -79,6 +80,13 @@ _EXCURSION_SHIFT = 5.0
 _EXCURSION_REACH = 0.25
 # fits of a piece again without its excursions, at most
 _EXCURSION_ROUNDS = 3
+# the noise correlation on the rod lengths (`length_noise_scale`): the kink statistic's half-window, frames;
+# tracks with fewer measured frames, or fewer such tracks, tell nothing; below _CORR_MIN_SCALE the errors are
+# taken as white (the DEM test drop's draws of white noise give 0.92–1.06)
+_CORR_WINDOW = 12
+_CORR_MIN_ROWS = 40
+_CORR_MIN_TRACKS = 5
+_CORR_MIN_SCALE = 1.3
 
 
 class FitError(ValueError):
@@ -125,6 +133,8 @@ class FitParams:
         `/fit`'s attrs give the residuals' long-run scale (`residual_noise_scale`, about 0.9 for white
         noise); a larger factor trades small kinks for fewer false ones (docs/trajectories.md has the
         measurements on a whole drop).
+    omega_noise_scale : float
+        Factor on the noise level of the angular velocity (from the first differences of the unsmoothed ω).
     max_gap : int
         Longest run of missing frames a fit bridges. A track with a longer gap (an occlusion the tracker
         closed, or a link to another rod) is fitted piece by piece: no kink or event spans the gap, and
@@ -154,6 +164,14 @@ class FitParams:
         times, each moving the rod about a length, which the quarter-length limit keeps. 0: off.
     excursion_frames : float
         Longest excursion, frames.
+    correlated_noise : bool
+        Measure how much errors that persist over frames enlarge the noise a kink test sees, on the rod
+        lengths |p2 − p1| of all tracks (a rigid rod's length carries no motion, only the errors;
+        `length_noise_scale`), and multiply `noise_scale` and `omega_noise_scale` (the axis errors come from
+        the same ends) by that factor when it is 1.3 or more (white noise
+        gives 1: the simulator's tests are fitted as before). The full simulated drop's reconstructed rods
+        give 3.1; with it the particle collision F1 goes 0.31 → 0.46 and the Haff times come nearer the
+        truth (docs/trajectories.md). False: the noise is taken as white.
     """
 
     kink_cost: float = 6.0
@@ -168,17 +186,22 @@ class FitParams:
     max_iter: int = 5
     solver: str = "fast"
     noise_scale: float | tuple[float, float, float] = 1.0
+    omega_noise_scale: float = 1.0
     max_gap: int = 10
     jump_ratio: float = 8.0
     excursion_ratio: float = 2.5
     excursion_frames: float = 12.0
+    correlated_noise: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.correlated_noise, bool | np.bool_):
+            raise FitError(f"fit: correlated_noise must be True or False, got {self.correlated_noise!r}")
+        object.__setattr__(self, "correlated_noise", bool(self.correlated_noise))
         for name in ("jump_ratio", "excursion_ratio", "excursion_frames"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
                 raise FitError(f"fit: {name} must be a finite number >= 0, got {v!r}")
-        for name in ("kink_cost", "omega_kink_cost", "eps"):
+        for name in ("kink_cost", "omega_kink_cost", "eps", "omega_noise_scale"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise FitError(f"fit: {name} must be a finite number > 0, got {v!r}")
@@ -610,7 +633,7 @@ def _fit_piece(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, fps: float, p
     omega = np.zeros((n, 3))
     om_frames, om_jumps = np.zeros(0), empty3
     if w_ok.sum() >= prm.min_frames:
-        sig_w = noise_level(np.where(w_ok[:, None], w_raw, 0.0), mask=w_ok, order=1)
+        sig_w = noise_level(np.where(w_ok[:, None], w_raw, 0.0), mask=w_ok, order=1) * prm.omega_noise_scale
         w_ma = moving_average(w_raw, prm.window, mask=w_ok)
         w_fit_ok = np.all(np.isfinite(w_ma), axis=1)
         wfit = fit_trend(np.where(w_fit_ok[:, None], w_ma, 0.0), kink_cost=prm.omega_kink_cost, mask=w_fit_ok,
@@ -796,6 +819,100 @@ def residual_noise_scale(results: Iterable[tuple[int, int, TrackFit]], scale=1.0
     return mad(r) * np.sqrt((1 + rho) / (1 - rho))
 
 
+def _kink_statistic(g: np.ndarray, on: np.ndarray, w: int) -> np.ndarray:
+    """The kink statistic of a series on a frame grid (`g` on the frames `on`), in units of its white-noise
+    standard deviation per unit noise: at each frame t the least-squares slope over the observed frames of
+    [t, t + w) minus that over [t − w, t), divided by √(1/Sₗ + 1/Sᵣ) (Sₗ, Sᵣ: the sums of squared frame
+    deviations of the two halves); halves with fewer than max(3, w/2) observed frames give nothing. Disjoint
+    halves make it N(0, σ²) for white noise of standard deviation σ whatever frames are missing.
+    """
+    x = np.arange(len(g), dtype=np.float64)
+    m = on.astype(np.float64)
+    y = np.where(on, g - np.median(g[on]), 0.0)
+    cums = [np.r_[0.0, np.cumsum(v)] for v in (m, m * x, m * x * x, m * y, m * x * y)]
+
+    def half(lo):
+        n, sx, sxx, sy, sxy = (c[lo + w] - c[lo] for c in cums)
+        sxx_c = sxx - sx * sx / np.maximum(n, 1)
+        return n, (sxy - sx * sy / np.maximum(n, 1)) / np.where(sxx_c > 0, sxx_c, np.inf), sxx_c
+
+    t = np.arange(w, len(g) - w + 1)
+    nl, bl, sl = half(t - w)
+    nr, br, sr = half(t)
+    ok = (nl >= max(3, w / 2)) & (nr >= max(3, w / 2)) & (sl > 0) & (sr > 0)
+    return (br[ok] - bl[ok]) / np.sqrt(1 / sl[ok] + 1 / sr[ok])
+
+
+def length_noise_scale(tracks: Iterable[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]], *,
+                       window: int = _CORR_WINDOW) -> float:
+    """How many times larger the noise a kink test sees is than the white-noise level of second differences,
+    measured on the rod lengths |p2 − p1| of tracks (the `FitParams.correlated_noise` factor).
+
+    A rigid rod's length does not move, so its series holds the measurement errors alone, with the same
+    persistence as the centre's (an end hidden for a few frames, a stereo pair that is off for a while).
+    Per track with at least 40 measured frames: the robust spread (MAD) of the kink statistic of the length
+    (the least-squares slope over the next `window` frames minus that over the previous `window`, in units of
+    its white-noise spread, missing frames allowed), divided by the length's white-noise level from its
+    second differences (`noise_level`); the median over the tracks. A wrong link to a rod of another length
+    is one outlier of the statistic, which the MAD ignores.
+
+    Parameters
+    ----------
+    tracks : iterable of (particle, rodtype, frames, p1, p2)
+        As `tracks_of` gives them.
+    window : int
+        Half-window of the kink statistic, frames (the stretch over which the fit weighs a kink).
+
+    Returns
+    -------
+    float
+        About 1 for white noise (0.92–1.06 over draws of the DEM test drop, also with frames missing), more for
+        errors that persist (AR(1) errors of lag-1 correlation 0.3 / 0.6: 1.6 / 2.9); the full simulated
+        drop's reconstructed rods 3.1. NaN with fewer than 5 such tracks.
+    """
+    ratios = []
+    for _, _, frames, p1, p2 in tracks:
+        good = _measured(p1, p2)
+        if good.sum() < _CORR_MIN_ROWS:
+            continue
+        f = frames[good]
+        g = np.zeros(int(f[-1] - f[0]) + 1)
+        on = np.zeros(len(g), bool)
+        g[f - f[0]] = np.linalg.norm(p2[good] - p1[good], axis=1)
+        on[f - f[0]] = True
+        sigma = float(noise_level(g, mask=on, order=2)[0])
+        if len(g) < 2 * window + 1 or not sigma > 0:
+            continue
+        z = _kink_statistic(g, on, window)
+        if len(z) >= 10:
+            ratios.append(1.4826 * np.median(np.abs(z - np.median(z))) / sigma)
+    return float(np.median(ratios)) if len(ratios) >= _CORR_MIN_TRACKS else math.nan
+
+
+def params_for(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]],
+               params: FitParams) -> tuple[FitParams, dict]:
+    """The parameters the tracks are fitted with: `params` with `noise_scale` multiplied by the tracks'
+    `length_noise_scale` where `FitParams.correlated_noise` asks for it and the factor is 1.3 or more (and
+    `omega_noise_scale` with it).
+
+    Returns
+    -------
+    FitParams
+    dict
+        ``/fit`` attrs: ``length_noise_scale`` (the measured factor, NaN when not measured),
+        ``noise_scale_used`` (the three factors the centres were fitted with) and ``omega_noise_scale_used``.
+    """
+    factor = length_noise_scale(tracks) if params.correlated_noise else math.nan
+    prm = params
+    if factor >= _CORR_MIN_SCALE:
+        ns = params.noise_scale
+        prm = replace(params, noise_scale=tuple(float(x) * factor for x in ns) if isinstance(ns, tuple)
+                      else float(ns) * factor, omega_noise_scale=params.omega_noise_scale * factor)
+    used = np.broadcast_to(np.asarray(prm.noise_scale, dtype=np.float64), (3,))
+    return prm, {"length_noise_scale": factor, "noise_scale_used": [float(x) for x in used],
+                 "omega_noise_scale_used": float(prm.omega_noise_scale)}
+
+
 def tracks_of(rods: Table) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
     """The tracks of a tracked ``/rods`` table: (particle, rodtype, frames, p1, p2) per track (rows with
     particle ≥ 0; the most frequent rod type), sorted by particle id.
@@ -850,7 +967,8 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     -------
     fit : Table
         ``/fit`` rows for every frame of every track from its first measured rod to its last, except on the
-        frames its fit has no piece for (`TrackFit.center`), sorted by particle, frame.
+        frames its fit has no piece for (`TrackFit.center`), sorted by particle, frame; attrs
+        ``residual_noise_scale`` and those of `params_for` (the noise factor from the rod lengths).
     collisions : Table
         ``/collisions``.
     """
@@ -858,6 +976,7 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     if not (isinstance(workers, int) and workers >= 1):
         raise FitError(f"fit: workers must be an integer >= 1, got {workers!r}")
     tracks = tracks_of(rods)
+    prm, info = params_for(tracks, prm)
     fps = float(experiment.fps)
     results: list[tuple[int, int, TrackFit]] = []
     if tracks:
@@ -873,7 +992,9 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
                 for f in progress(futs, desc="fit", unit="batch", quiet=quiet):
                     results += f.result()
         results.sort(key=lambda r: r[0])
-    return assemble(results, experiment, params=prm, collision_params=collision_params)
+    fit, coll = assemble(results, experiment, params=prm, collision_params=collision_params)
+    fit.attrs.update(info)
+    return fit, coll
 
 
 def track_data(results: Iterable[tuple[int, int, TrackFit]]) -> dict[int, TrackData]:
@@ -973,7 +1094,8 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     -------
     dict
         Summary: tracks, rows, collisions per kind, the residual noise scale per axis
-        (`residual_noise_scale`).
+        (`residual_noise_scale`), the noise factor measured on the rod lengths (`length_noise_scale`) and the
+        noise scale the tracks were fitted with (`noise_scale_used`).
 
     Raises
     ------
@@ -997,4 +1119,5 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     kinds = np.asarray(coll["kind"])
     return {"tracks": int(len(np.unique(fit["particle"]))) if len(fit) else 0, "rows": len(fit),
             "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0)),
-            "residual_noise_scale": list(fit.attrs["residual_noise_scale"])}
+            "residual_noise_scale": list(fit.attrs["residual_noise_scale"]),
+            "length_noise_scale": fit.attrs["length_noise_scale"], "noise_scale_used": fit.attrs["noise_scale_used"]}

@@ -338,17 +338,24 @@ def _solve_fast(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int,
 
 
 def _solve_interior(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int) -> np.ndarray:
-    """The full-size interior-point method to the final tolerance (the fast path's last resort)."""
+    """The full-size interior-point method to the final tolerance (the fast path's last resort); where it
+    stalls short of `_STALL_GAP`, the cvxpy + Clarabel reference solves the problem instead.
+    """
     from tracker import _tf_kernels as kern
 
     x = _fill_missing(y, m)
     info = kern.pdip_solve(y, m, lw, order, x, _RELTOL, 200)
     # a stall (status 2) a little short of the tolerance is the optimum to rounding (seen on short pieces of
-    # real tracks whose fit is one straight line: relative gap 5e-11 against 1e-11)
+    # real tracks whose fit is one straight line: relative gap 5e-11 against 1e-11); a stall farther off (a
+    # 25-frame piece of a reconstructed track at a relative gap of 7e-9, tests/data/trendfilter_order2_stall.npz)
+    # goes to the reference solver, which is slower but rare
     if info[1] == 2 and not info[2] <= _STALL_GAP * max(1.0, abs(info[3])):
-        n, k = y.shape
-        raise TrendFilterError(f"trend filter: the interior-point method failed (n = {n}, k = {k}, "
-                               f"order = {order}); try solver='cvxpy'")
+        try:
+            return _solve_cvxpy(y, m, lw, order)
+        except TrendFilterError:
+            n, k = y.shape
+            raise TrendFilterError(f"trend filter: the interior-point method and cvxpy both failed (n = {n}, "
+                                   f"k = {k}, order = {order})") from None
     return x
 
 

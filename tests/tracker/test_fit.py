@@ -464,6 +464,99 @@ def test_noise_scale_removes_the_kinks_of_correlated_noise():
     np.testing.assert_allclose(f.noise / g.noise, [1.0, 2.0, 3.0])
 
 
+def ends_apart_track(seed, rho, n=300, sigma=2e-4, drop=0.0):
+    """`correlated_track`'s rod with the two ends' AR(1) errors drawn independently (so its length carries
+    them too, as a rod's length does when one end is found wrong for a few frames), a fraction `drop` of the
+    frames missing."""
+    frames, p1, _ = correlated_track(seed, rho, n=n, sigma=sigma)
+    _, _, p2 = correlated_track(seed + 1000, rho, n=n, sigma=sigma)   # the same motion, its own errors
+    rng = np.random.default_rng(seed + 2000)
+    keep = rng.random(n) >= drop
+    keep[[0, -1]] = True
+    return frames[keep], p1[keep], p2[keep]
+
+
+def ar1_length_scale(rho, window=12):
+    """`length_noise_scale` of AR(1) errors of lag-1 correlation rho: the kink statistic's standard deviation
+    (disjoint half-windows, no frame missing) in units of white noise at the second-difference level."""
+    w = window
+    x = np.arange(w) - (w - 1) / 2
+    slope = x / np.sum(x**2)
+    k = np.r_[-slope, slope] / math.sqrt(2 / np.sum(x**2))
+    lag = np.abs(np.subtract.outer(np.arange(2 * w), np.arange(2 * w)))
+    sd_stat = math.sqrt(k @ rho**lag @ k)
+    sd_d2 = math.sqrt((6 - 8 * rho + 2 * rho**2) / 6)
+    return sd_stat / sd_d2
+
+
+def test_length_noise_scale_tells_persisting_errors_from_white_noise():
+    """White errors give about 1 (frames missing or not); AR(1) errors of ρ = 0.6 on each end give what
+    the AR(1) model says (2.9 at window 12); ends sharing their errors (`correlated_track`: a rigid shift)
+    leave the length exact, so there is nothing to measure there."""
+    def scale(rho, drop=0.0):
+        tracks = [(s, 1, *ends_apart_track(s, rho, drop=drop)) for s in range(12)]
+        return fit_mod.length_noise_scale(tracks)
+
+    assert 0.9 < scale(0.0) < 1.15
+    assert 0.9 < scale(0.0, drop=0.15) < 1.15
+    want = ar1_length_scale(0.6)
+    assert 2.8 < want < 3.0
+    assert abs(scale(0.6) / want - 1) < 0.12, (scale(0.6), want)
+    assert abs(scale(0.6, drop=0.15) / want - 1) < 0.15
+    assert math.isnan(fit_mod.length_noise_scale([(s, 1, *ends_apart_track(s, 0.6)) for s in range(4)]))
+    assert math.isnan(fit_mod.length_noise_scale([(s, 1, *ends_apart_track(s, 0.6, n=30)) for s in range(8)]))
+
+
+def test_fit_rods_scales_the_noise_by_the_length_factor():
+    """Tracks whose ends carry persisting errors are fitted with the noise times the factor measured on their
+    lengths: one kink each instead of tens; white errors keep scale 1 (the fit is the one with
+    correlated_noise off), and so do the DEM tests."""
+    def rods_of(rho):
+        rows = [ends_apart_track(s, rho) for s in range(8)]
+        return Table({"frame": np.concatenate([r[0] for r in rows]),
+                      "particle": np.repeat(np.arange(8), [len(r[0]) for r in rows]),
+                      "rodtype": np.ones(sum(len(r[0]) for r in rows), np.int16),
+                      "p1": np.concatenate([r[1] for r in rows]), "p2": np.concatenate([r[2] for r in rows])})
+
+    rods = rods_of(0.6)
+    fit, _ = fit_rods(rods, mixture())
+    k = fit.attrs["length_noise_scale"]
+    assert 2.5 < k < 3.5 and fit.attrs["noise_scale_used"] == [k, k, k]
+    assert fit.attrs["omega_noise_scale_used"] == k
+    tracks = fit_mod.tracks_of(rods)
+    used, _ = fit_mod.params_for(tracks, FitParams(noise_scale=(1.0, 2.0, 1.0), omega_noise_scale=0.5))
+    np.testing.assert_allclose(used.noise_scale, (k, 2 * k, k))
+    assert used.omega_noise_scale == pytest.approx(0.5 * k)
+    for _, _, fr, a, b in tracks:
+        n_white = len(fit_track(fr, a, b, fps=FPS, params=FitParams(correlated_noise=False)).kink_frames)
+        n_scaled = len(fit_track(fr, a, b, fps=FPS, params=FitParams(noise_scale=k)).kink_frames)
+        assert n_white >= 6 and n_scaled <= 2, (n_white, n_scaled)
+    white = rods_of(0.0)
+    f1, c1 = fit_rods(white, mixture())
+    f0, c0 = fit_rods(white, mixture(), params=FitParams(correlated_noise=False))
+    assert f1.attrs["length_noise_scale"] < 1.3 and f1.attrs["noise_scale_used"] == [1.0, 1.0, 1.0]
+    np.testing.assert_array_equal(f1["velocity"], f0["velocity"])
+    np.testing.assert_array_equal(c1["frame"], c0["frame"])
+    assert math.isnan(f0.attrs["length_noise_scale"])
+
+
+def test_omega_noise_scale_weighs_the_angular_velocity_jumps():
+    """A rod whose rotation speeds up from 8 to 14 rad/s at frame 70 (0.2 mm endpoint noise): the ω fit finds
+    the jump at its noise level (scale 1) and not with the noise taken 4 times larger."""
+    n = 140
+    t = np.arange(n) / FPS
+    ang = np.where(t * FPS < 70.25, 8 * t, 8 * 0.7025 + 14 * (t - 0.7025))
+    u = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n)])
+    c = np.array([0.1, -0.05, 0.02]) * t[:, None]
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        p1 = c - 0.005 * u + rng.normal(size=(n, 3)) * 2e-4
+        p2 = c + 0.005 * u + rng.normal(size=(n, 3)) * 2e-4
+        jumps = [fit_track(np.arange(n), p1, p2, fps=FPS, params=FitParams(omega_noise_scale=k)).omega_frames
+                 for k in (1.0, 4.0)]
+        assert len(jumps[0]) == 1 and abs(jumps[0][0] - 70.25) < 2.5 and len(jumps[1]) == 0
+
+
 def test_fit_track_rejects_repeated_frames_and_bad_shapes():
     frames, p1, p2, _, _ = rotating_rod(n=20)
     with pytest.raises(FitError, match="two rows in frame 3"):
@@ -482,7 +575,9 @@ def test_fit_track_rejects_repeated_frames_and_bad_shapes():
                                                ({"max_gap": -1}, "max_gap"), ({"max_gap": 2.5}, "max_gap"),
                                                ({"excursion_ratio": -1.0}, "excursion_ratio"),
                                                ({"excursion_frames": math.nan}, "excursion_frames"),
-                                               ({"jump_ratio": True}, "jump_ratio")])
+                                               ({"jump_ratio": True}, "jump_ratio"),
+                                               ({"correlated_noise": 1}, "correlated_noise"),
+                                               ({"omega_noise_scale": 0.0}, "omega_noise_scale")])
 def test_fit_params_are_validated(kwargs, match):
     with pytest.raises(FitError, match=match):
         FitParams(**kwargs)
@@ -602,6 +697,10 @@ def test_cli_fit_and_its_errors(exp_file, tmp_path, capsys):
     assert main(["fit", str(exp_file), "-q", "--jump-ratio", "0", "--excursion-ratio", "6"]) == 0
     attrs = store.read_table(exp_file, "fit").attrs
     assert attrs["fit_jump_ratio"] == 0.0 and attrs["fit_excursion_ratio"] == 6.0
+    assert attrs["fit_correlated_noise"] is True or attrs["fit_correlated_noise"] == 1
+    assert main(["fit", str(exp_file), "-q", "--white-noise"]) == 0
+    attrs = store.read_table(exp_file, "fit").attrs
+    assert not attrs["fit_correlated_noise"] and math.isnan(attrs["length_noise_scale"])
     # hand-corrected /collisions are kept unless --force
     coll = store.read_table(exp_file, "collisions")
     coll.attrs["corrected"] = True

@@ -3,6 +3,8 @@ full reweighted fit on piecewise-linear stand-ins with known kinks, and input va
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -554,13 +556,29 @@ def test_a_stall_just_short_of_the_tolerance_is_accepted():
     assert obj <= tf.objective(y, xc, lam=1.0, weights=lw, mask=m, order=2) * (1 + 1e-6)
 
 
+def test_a_stall_far_from_the_tolerance_goes_to_the_reference_solver():
+    """A 25-frame piece of a reconstructed track fitted at noise scale 3.07 (the stage's reweighted weights):
+    the interior-point method stalls at a relative gap of 7e-9, beyond what rounding explains; `rodtrack fit`
+    stopped with a TrendFilterError. The fast path now hands such a solve to cvxpy + Clarabel."""
+    d = np.load(Path(__file__).parents[1] / "data" / "trendfilter_order2_stall.npz")
+    y, m, lw = d["y"], d["m"], d["lw"]
+    x0 = tf._fill_missing(y, m)
+    info = kern.pdip_solve(y, m, lw, 2, x0, tf._RELTOL, 200)
+    assert info[1] == 2 and info[2] > tf._STALL_GAP * abs(info[3])    # the stall this guards
+    x = tf._solve_interior(y, m, lw, 2)
+    xc = tf._solve_cvxpy(y, m, lw, 2)
+    np.testing.assert_allclose(x, xc, atol=1e-6)
+    fast = tf.trend_filter(y, lam=1.0, weights=lw, mask=m, order=2, solver="fast")
+    ref = tf.trend_filter(y, lam=1.0, weights=lw, mask=m, order=2, solver="cvxpy")
+    o_fast, o_ref = (tf.objective(y, v, lam=1.0, weights=lw, mask=m, order=2) for v in (fast, ref))
+    assert abs(o_fast - o_ref) <= 1e-6 * abs(o_ref)
+
+
 def test_order_one_with_missing_frames_is_solved_on_the_observed_frames():
     """The ω fit of a real track (228 frames, three runs of 5, 3 and 23 missing frames, reweighted penalty):
     the full-size interior-point problem has a flat direction inside the runs and stalled at a relative gap
     of 3e-9 (`rodtrack fit` stopped with a TrendFilterError). Collapsing each run into its edge of smallest
     weight is exact (`_collapse_missing`) and the reduced problem is well posed."""
-    from pathlib import Path
-
     d = np.load(Path(__file__).parents[1] / "data" / "trendfilter_order1_stall.npz")
     y, m, lw = d["y"], d["m"], d["lw"]
     x0 = tf._fill_missing(y, m)

@@ -50,8 +50,13 @@ def add_fit_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -
     parser.add_argument("--omega-kink-cost", type=float, default=None,
                         help="cost of an angular-velocity jump in noise units; default 12")
     parser.add_argument("--noise-scale", type=_noise_scale, default=None, metavar="F or FX,FY,FZ",
-                        help="factor on each track's noise level from second differences (default 1, for white "
-                             "noise; /fit's attrs give the residual scale, residual_noise_scale, to set it from)")
+                        help="factor on each track's noise level from second differences (default 1; times the "
+                             "factor measured on the rods' lengths unless --white-noise; /fit's attrs give the "
+                             "residual scale, residual_noise_scale)")
+    parser.add_argument("--white-noise", action="store_true",
+                        help="take the measurement errors as white: no factor on the noise level from the "
+                             "persistence of the errors over frames, which is otherwise measured on the rods' "
+                             "lengths and applied from 1.3 on")
     parser.add_argument("--max-gap", type=int, default=None,
                         help="longest run of missing frames a track's fit bridges; a longer gap splits it "
                              "(default 10; 0: bridge every gap)")
@@ -83,7 +88,7 @@ def fit_params(args: argparse.Namespace):
 
     changes = {k: getattr(args, k) for k in ("kink_cost", "omega_kink_cost", "noise_scale", "max_gap",
                                              "jump_ratio", "excursion_ratio") if getattr(args, k) is not None}
-    return FitParams(solver=args.solver, **changes)
+    return FitParams(solver=args.solver, correlated_noise=not args.white_noise, **changes)
 
 
 def collision_params(args: argparse.Namespace):

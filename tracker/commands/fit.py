@@ -35,8 +35,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"fit: {summary['tracks']} tracks, {summary['rows']} rows, {summary['collisions']} collisions "
               f"({summary['wall']} wall, {summary['particle']} particle) -> {path}")
-        g = summary["residual_noise_scale"]
+        k, used, g = summary["length_noise_scale"], summary["noise_scale_used"], summary["residual_noise_scale"]
+        if k == k:
+            print(f"fit: noise factor from the rod lengths {k:.2f} (white noise 1, applied from 1.3): centres "
+                  "fitted with noise scale " + " / ".join(f"{x:.2f}" for x in used) + " (x / y / z)")
         if all(x == x for x in g):
-            print("fit: residual noise scale " + " / ".join(f"{x:.2f}" for x in g) + " (x / y / z; white noise "
-                  "about 0.9: above 1.25 the errors persist over frames, see --noise-scale)")
+            print("fit: residual noise scale " + " / ".join(f"{x:.2f}" for x in g) + " (x / y / z, in units of the "
+                  "white-noise level; white noise about 0.9)")
     return 0

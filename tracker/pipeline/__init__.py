@@ -648,15 +648,17 @@ def _fit_on_cluster(run: _Run, params, cprm) -> dict:
         raise fitmod.FitError(f"{run.out}: /rods has no tracked rows (particle >= 0); run `rodtrack track` first")
     # the per-track steps of tracker.fit.fit_rods, with the batches sent to the cluster
     tracks = fitmod.tracks_of(rods)
+    used, info = fitmod.params_for(tracks, params)
     results = []
     if tracks:
         nb = max(1, min(len(tracks), 4 * _n_workers(run.client, run.workers)))
         batches = [tracks[i::nb] for i in range(nb)]
-        futures = run.client.map(fitmod.fit_batch, batches, fps=float(exp.fps), prm=params, pure=False)
+        futures = run.client.map(fitmod.fit_batch, batches, fps=float(exp.fps), prm=used, pure=False)
         for part in run.client.gather(futures):
             results += part
         results.sort(key=lambda r: r[0])
-    fit, coll = fitmod.assemble(results, exp, params=params, collision_params=cprm)
+    fit, coll = fitmod.assemble(results, exp, params=used, collision_params=cprm)
+    fit.attrs.update(info)
     attrs = {"stage": "fit", **{f"fit_{k}": v for k, v in asdict(params).items()},
              **{f"collision_{k}": v for k, v in asdict(cprm).items()}}
     fit.attrs.update(attrs)
@@ -664,7 +666,8 @@ def _fit_on_cluster(run: _Run, params, cprm) -> dict:
     store.write_tables(run.out, {"fit": fit, "collisions": coll}, force=run.force)
     kinds = np.asarray(coll["kind"])
     return {"tracks": int(len(np.unique(fit["particle"]))) if len(fit) else 0, "rows": len(fit),
-            "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0))}
+            "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0)),
+            "length_noise_scale": info["length_noise_scale"]}
 
 
 def _stage_fit(run: _Run, params, cprm) -> StageRun:
@@ -692,8 +695,10 @@ def _stage_fit(run: _Run, params, cprm) -> StageRun:
                      force=run.force)
     seconds = time.perf_counter() - t0
     run.save("fit", key, run.fps("fit", "collisions"), inputs, seconds)
+    k = s["length_noise_scale"]
+    factor = f", noise factor {k:.2f} from the rod lengths" if k == k else ""
     return StageRun("fit", "ran", seconds, f"{s['tracks']} tracks, {s['rows']} rows, {s['collisions']} collisions "
-                                           f"({s['particle']} particle, {s['wall']} wall) -> /fit, /collisions")
+                                           f"({s['particle']} particle, {s['wall']} wall{factor}) -> /fit, /collisions")
 
 
 def _stage_analyze(run: _Run, opts: AnalyzeOptions, report: Path) -> StageRun:
