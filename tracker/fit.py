@@ -4,9 +4,10 @@
 Per track (rows of ``/rods`` with one particle id ≥ 0):
 
 1. centre c = (p1 + p2)/2 and axis u = (p2 − p1)/|p2 − p1| on every frame from the track's first to its
-   last (frames without a finite rod are missing; the axis sign is kept continuous, u·u_prev > 0); a run of
-   more than `FitParams.max_gap` missing frames splits the track into pieces fitted on their own, with no
-   ``/fit`` rows inside the gap;
+   last (frames without a finite rod are missing, and so are rows whose rod length is far off the track's,
+   `FitParams.length_tolerance`; the axis sign is kept continuous, u·u_prev > 0); a run of more than
+   `FitParams.max_gap` missing frames splits the track into pieces fitted on their own, with no ``/fit`` rows
+   inside the gap;
 2. *jumps* in the measured centres (a frame-to-frame step far longer than the rod's steps around it and than
    the noise: the track went on with another rod, or the reconstruction jumped) split the track there; a jump
    that comes back within a few frames is a spike, whose frames are left out (`FitParams.jump_ratio`);
@@ -164,6 +165,13 @@ class FitParams:
         times, each moving the rod about a length, which the quarter-length limit keeps. 0: off.
     excursion_frames : float
         Longest excursion, frames.
+    length_tolerance : float
+        Rows whose rod length |p2 − p1| is off the track's median length by more than this fraction of it
+        (and by more than 5 robust standard deviations of the track's lengths) are left out of the fit, as
+        missing frames (their ``/fit`` rows are interpolated): a rigid rod's length does not change, so such a
+        row has an end found wrong (on the full simulated drop's tracked rods 1.5 % of the rows at 0.15; their
+        centres are off by half the length error and the fit followed them with kinks). Tracks of fewer than 10
+        measured rows are not tested; white endpoint noise of 0.3 mm on 1 cm rods leaves out nothing. 0: off.
     correlated_noise : bool
         Measure how much errors that persist over frames enlarge the noise a kink test sees, on the rod
         lengths |p2 − p1| of all tracks (a rigid rod's length carries no motion, only the errors;
@@ -192,12 +200,13 @@ class FitParams:
     excursion_ratio: float = 2.5
     excursion_frames: float = 12.0
     correlated_noise: bool = True
+    length_tolerance: float = 0.15
 
     def __post_init__(self) -> None:
         if not isinstance(self.correlated_noise, bool | np.bool_):
             raise FitError(f"fit: correlated_noise must be True or False, got {self.correlated_noise!r}")
         object.__setattr__(self, "correlated_noise", bool(self.correlated_noise))
-        for name in ("jump_ratio", "excursion_ratio", "excursion_frames"):
+        for name in ("jump_ratio", "excursion_ratio", "excursion_frames", "length_tolerance"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
                 raise FitError(f"fit: {name} must be a finite number >= 0, got {v!r}")
@@ -391,6 +400,14 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     good = _measured(p1, p2)
     if not good.any():
         return _unmeasured(frames)
+    if prm.length_tolerance > 0:
+        off = _length_outliers(p1, p2, good, prm.length_tolerance)
+        if off.any():
+            good = good & ~off
+            p1, p2 = p1.copy(), p2.copy()
+            p1[off] = p2[off] = np.nan
+            if not good.any():
+                return _unmeasured(frames)
     starts = np.zeros(0, np.int64)
     if prm.jump_ratio > 0:
         spike, starts = _jumps(frames, (p1 + p2) / 2, good, prm.jump_ratio)
@@ -415,6 +432,21 @@ def _measured(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         return np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1) & (
             np.linalg.norm(p2 - p1, axis=1) > 0)
+
+
+def _length_outliers(p1: np.ndarray, p2: np.ndarray, good: np.ndarray, tol: float) -> np.ndarray:
+    """Rows whose rod length |p2 − p1| is off the track's median by more than `tol` of it and 5 robust
+    standard deviations of the lengths (`FitParams.length_tolerance`); none for tracks of fewer than 10
+    measured rows.
+    """
+    off = np.zeros(len(good), bool)
+    if good.sum() < 10:
+        return off
+    L = np.linalg.norm(p2[good] - p1[good], axis=1)
+    med = float(np.median(L))
+    spread = 1.4826 * float(np.median(np.abs(L - med)))
+    off[good] = np.abs(L - med) > max(tol * med, 5 * spread)
+    return off
 
 
 def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:

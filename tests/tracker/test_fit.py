@@ -557,6 +557,27 @@ def test_omega_noise_scale_weighs_the_angular_velocity_jumps():
         assert len(jumps[0]) == 1 and abs(jumps[0][0] - 70.25) < 2.5 and len(jumps[1]) == 0
 
 
+def test_rows_with_a_wrong_rod_length_are_left_out():
+    """Frames 60–62 of a straight-moving rod have end 2 found 3 mm short (the rod's length 7 mm instead of
+    10): their centres are 1.5 mm off. With the length test they are missing frames (interpolated rows) and
+    the fit is one line; without it (0) the fit follows them with kinks; white noise alone leaves out
+    nothing."""
+    frames, p1, p2, vel, _ = rotating_rod(n=150, w=0.0, seed=3)
+    clean = fit_mod._length_outliers(p1, p2, fit_mod._measured(p1, p2), 0.15)
+    assert not clean.any()
+    u = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1)[:, None]
+    bad = p2.copy()
+    bad[60:63] -= 0.003 * u[60:63]
+    off = fit_mod._length_outliers(p1, bad, fit_mod._measured(p1, bad), 0.15)
+    assert np.flatnonzero(off).tolist() == [60, 61, 62]
+    f = fit_track(frames, p1, bad, fps=FPS)
+    assert len(f.kink_frames) == 0 and not f.observed[60:63].any() and np.all(np.isfinite(f.velocity))
+    np.testing.assert_allclose(f.velocity, vel, atol=0.05 * np.linalg.norm(vel[0]))
+    g = fit_track(frames, p1, bad, fps=FPS, params=FitParams(length_tolerance=0.0))
+    assert len(g.kink_frames) >= 2
+    assert np.max(np.linalg.norm(g.velocity - vel, axis=1)) > 0.2 * np.linalg.norm(vel[0])
+
+
 def test_fit_track_rejects_repeated_frames_and_bad_shapes():
     frames, p1, p2, _, _ = rotating_rod(n=20)
     with pytest.raises(FitError, match="two rows in frame 3"):
@@ -577,7 +598,8 @@ def test_fit_track_rejects_repeated_frames_and_bad_shapes():
                                                ({"excursion_frames": math.nan}, "excursion_frames"),
                                                ({"jump_ratio": True}, "jump_ratio"),
                                                ({"correlated_noise": 1}, "correlated_noise"),
-                                               ({"omega_noise_scale": 0.0}, "omega_noise_scale")])
+                                               ({"omega_noise_scale": 0.0}, "omega_noise_scale"),
+                                               ({"length_tolerance": -0.1}, "length_tolerance")])
 def test_fit_params_are_validated(kwargs, match):
     with pytest.raises(FitError, match=match):
         FitParams(**kwargs)
@@ -698,9 +720,10 @@ def test_cli_fit_and_its_errors(exp_file, tmp_path, capsys):
     attrs = store.read_table(exp_file, "fit").attrs
     assert attrs["fit_jump_ratio"] == 0.0 and attrs["fit_excursion_ratio"] == 6.0
     assert attrs["fit_correlated_noise"] is True or attrs["fit_correlated_noise"] == 1
-    assert main(["fit", str(exp_file), "-q", "--white-noise"]) == 0
+    assert main(["fit", str(exp_file), "-q", "--white-noise", "--length-tolerance", "0"]) == 0
     attrs = store.read_table(exp_file, "fit").attrs
     assert not attrs["fit_correlated_noise"] and math.isnan(attrs["length_noise_scale"])
+    assert attrs["fit_length_tolerance"] == 0.0
     # hand-corrected /collisions are kept unless --force
     coll = store.read_table(exp_file, "collisions")
     coll.attrs["corrected"] = True

@@ -67,6 +67,9 @@ def add_fit_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -
     parser.add_argument("--excursion-ratio", type=float, default=None,
                         help="kinks a few frames apart whose velocity changes cancel, this many times faster than "
                              "the rod around them, are a measurement error: left out or split (default 2.5; 0: off)")
+    parser.add_argument("--length-tolerance", type=float, default=None,
+                        help="rows whose rod length is off the track's median by more than this fraction are left "
+                             "out of the fit (an end found wrong; default 0.15; 0: off)")
     parser.add_argument("--wall-tol", type=float, default=None,
                         help="largest end-cap gap to a wall for a wall collision, m; default 0.0025")
 
@@ -87,7 +90,8 @@ def fit_params(args: argparse.Namespace):
     from tracker.fit import FitParams
 
     changes = {k: getattr(args, k) for k in ("kink_cost", "omega_kink_cost", "noise_scale", "max_gap",
-                                             "jump_ratio", "excursion_ratio") if getattr(args, k) is not None}
+                                             "jump_ratio", "excursion_ratio", "length_tolerance")
+               if getattr(args, k) is not None}
     return FitParams(solver=args.solver, correlated_noise=not args.white_noise, **changes)
 
 
