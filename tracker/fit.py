@@ -59,9 +59,11 @@ __all__ = [
     "fit_track",
     "length_noise_scale",
     "moving_average",
+    "params_for",
     "residual_noise_scale",
     "track_data",
     "tracks_of",
+    "write_fit",
 ]
 
 
@@ -83,11 +85,15 @@ _EXCURSION_REACH = 0.25
 _EXCURSION_ROUNDS = 3
 # the noise correlation on the rod lengths (`length_noise_scale`): the kink statistic's half-window, frames;
 # tracks with fewer measured frames, or fewer such tracks, tell nothing; below _CORR_MIN_SCALE the errors are
-# taken as white (the DEM test drop's draws of white noise give 0.92–1.06)
+# taken as white (the DEM test drop's draws of white noise give 0.90–1.09)
 _CORR_WINDOW = 12
 _CORR_MIN_ROWS = 40
 _CORR_MIN_TRACKS = 5
 _CORR_MIN_SCALE = 1.3
+# rows with a wrong rod length (`FitParams.length_tolerance`): off by more than this many robust standard
+# deviations of the track's lengths too; tracks with fewer measured rows are not tested
+_LENGTH_SPREADS = 5.0
+_LENGTH_MIN_ROWS = 10
 
 
 class FitError(ValueError):
@@ -168,18 +174,24 @@ class FitParams:
     length_tolerance : float
         Rows whose rod length |p2 − p1| is off the track's median length by more than this fraction of it
         (and by more than 5 robust standard deviations of the track's lengths) are left out of the fit, as
-        missing frames (their ``/fit`` rows are interpolated): a rigid rod's length does not change, so such a
-        row has an end found wrong (on the full simulated drop's tracked rods 1.5 % of the rows at 0.15; their
-        centres are off by half the length error and the fit followed them with kinks). Tracks of fewer than 10
-        measured rows are not tested; white endpoint noise of 0.3 mm on 1 cm rods leaves out nothing. 0: off.
+        missing frames: a rigid rod's length does not change, so such a row has an end found wrong (on the full
+        simulated drop's tracked rods 1.5 % of the rows at 0.15; their centres are off by half the length error
+        and the fit followed them with kinks). Their ``/fit`` rows are interpolated, except where they make a
+        gap longer than `max_gap` (the track is split there) or lie before a track's first kept row or after
+        its last (no rows). Tracks of fewer than 10 measured rows are not tested; white endpoint noise of
+        0.3 mm on 1 cm rods leaves out nothing. 0: off.
     correlated_noise : bool
-        Measure how much errors that persist over frames enlarge the noise a kink test sees, on the rod
-        lengths |p2 − p1| of all tracks (a rigid rod's length carries no motion, only the errors;
-        `length_noise_scale`), and multiply `noise_scale` and `omega_noise_scale` (the axis errors come from
-        the same ends) by that factor when it is 1.3 or more (white noise
-        gives 1: the simulator's tests are fitted as before). The full simulated drop's reconstructed rods
-        give 3.1; with it the particle collision F1 goes 0.31 → 0.46 and the Haff times come nearer the
-        truth (docs/trajectories.md). False: the noise is taken as white.
+        The stage (`fit_rods`, `fit_file`, ``rodtrack fit``, the pipeline; `params_for`) measures how much
+        errors that persist over frames enlarge the noise a kink test sees, on the rod lengths |p2 − p1| of all
+        tracks of the drop (a rigid rod's length carries no motion, only the errors; `length_noise_scale`,
+        without the rows `length_tolerance` leaves out), and multiplies `noise_scale` and `omega_noise_scale`
+        by that factor when it is 1.3 or more (white noise gives 1: the simulator's tests are fitted as
+        before). The factor is measured for the centre's kink test; the ω fit takes it too because the axis
+        errors come from the same ends and persist at least as long (measured against the truth on the full
+        simulated drop; docs/trajectories.md), not from a test of its own. The full simulated drops'
+        reconstructed rods give about 3; with it the particle collision F1 goes 0.31 → 0.46 and the Haff
+        times come nearer the truth. False: the noise is taken as white. `fit_track` and `fit_batch` fit with
+        the parameters they are given (the factor is a property of the whole drop).
     """
 
     kink_cost: float = 6.0
@@ -435,17 +447,17 @@ def _measured(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
 
 
 def _length_outliers(p1: np.ndarray, p2: np.ndarray, good: np.ndarray, tol: float) -> np.ndarray:
-    """Rows whose rod length |p2 − p1| is off the track's median by more than `tol` of it and 5 robust
-    standard deviations of the lengths (`FitParams.length_tolerance`); none for tracks of fewer than 10
-    measured rows.
+    """Rows whose rod length |p2 − p1| is off the track's median by more than `tol` of it and
+    `_LENGTH_SPREADS` robust standard deviations of the lengths (`FitParams.length_tolerance`); none for
+    tracks of fewer than `_LENGTH_MIN_ROWS` measured rows or with `tol` 0.
     """
     off = np.zeros(len(good), bool)
-    if good.sum() < 10:
+    if tol <= 0 or good.sum() < _LENGTH_MIN_ROWS:
         return off
     L = np.linalg.norm(p2[good] - p1[good], axis=1)
     med = float(np.median(L))
     spread = 1.4826 * float(np.median(np.abs(L - med)))
-    off[good] = np.abs(L - med) > max(tol * med, 5 * spread)
+    off[good] = np.abs(L - med) > max(tol * med, _LENGTH_SPREADS * spread)
     return off
 
 
@@ -876,7 +888,7 @@ def _kink_statistic(g: np.ndarray, on: np.ndarray, w: int) -> np.ndarray:
 
 
 def length_noise_scale(tracks: Iterable[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]], *,
-                       window: int = _CORR_WINDOW) -> float:
+                       window: int = _CORR_WINDOW, length_tolerance: float = 0.0) -> float:
     """How many times larger the noise a kink test sees is than the white-noise level of second differences,
     measured on the rod lengths |p2 − p1| of tracks (the `FitParams.correlated_noise` factor).
 
@@ -885,26 +897,40 @@ def length_noise_scale(tracks: Iterable[tuple[int, int, np.ndarray, np.ndarray, 
     Per track with at least 40 measured frames: the robust spread (MAD) of the kink statistic of the length
     (the least-squares slope over the next `window` frames minus that over the previous `window`, in units of
     its white-noise spread, missing frames allowed), divided by the length's white-noise level from its
-    second differences (`noise_level`); the median over the tracks. A wrong link to a rod of another length
-    is one outlier of the statistic, which the MAD ignores.
+    second differences (`noise_level`); the median over the tracks. The rows the fit leaves out for their
+    length (`length_tolerance`, `FitParams.length_tolerance`) are left out here too: a few wrong ends in white
+    noise would otherwise read as persisting errors (6 % of such rows put white noise at 1.6). A step of the
+    length (a wrong link to a rod of another length) moves 2 `window` − 1 values of a track's statistic; the
+    median over the tracks keeps such tracks from setting the factor.
 
     Parameters
     ----------
     tracks : iterable of (particle, rodtype, frames, p1, p2)
         As `tracks_of` gives them.
     window : int
-        Half-window of the kink statistic, frames (the stretch over which the fit weighs a kink).
+        Half-window of the kink statistic, frames (the stretch over which the fit weighs a kink), ≥ 2.
+    length_tolerance : float
+        Leave out the rows `_length_outliers` finds at this tolerance (0: none).
 
     Returns
     -------
     float
-        About 1 for white noise (0.92–1.06 over draws of the DEM test drop, also with frames missing), more for
-        errors that persist (AR(1) errors of lag-1 correlation 0.3 / 0.6: 1.6 / 2.9); the full simulated
-        drop's reconstructed rods 3.1. NaN with fewer than 5 such tracks.
+        About 1 for white noise (0.90–1.09 over draws of the DEM test drops, also with frames missing), more
+        for errors that persist (AR(1) errors of lag-1 correlation 0.3 / 0.6: 1.73 / 3.10, where the AR(1)
+        model gives 1.63 / 2.92); the full simulated drops' reconstructed rods about 3. NaN with fewer than
+        5 such tracks.
+
+    Raises
+    ------
+    FitError
+        `window` is not an integer ≥ 2.
     """
+    if not (isinstance(window, int) and not isinstance(window, bool) and window >= 2):
+        raise FitError(f"fit: window must be an integer >= 2, got {window!r}")
     ratios = []
     for _, _, frames, p1, p2 in tracks:
         good = _measured(p1, p2)
+        good &= ~_length_outliers(p1, p2, good, length_tolerance)
         if good.sum() < _CORR_MIN_ROWS:
             continue
         f = frames[good]
@@ -923,9 +949,16 @@ def length_noise_scale(tracks: Iterable[tuple[int, int, np.ndarray, np.ndarray, 
 
 def params_for(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]],
                params: FitParams) -> tuple[FitParams, dict]:
-    """The parameters the tracks are fitted with: `params` with `noise_scale` multiplied by the tracks'
-    `length_noise_scale` where `FitParams.correlated_noise` asks for it and the factor is 1.3 or more (and
-    `omega_noise_scale` with it).
+    """The parameters a drop's tracks are fitted with (the stage's step before `fit_batch`): `params` with
+    `noise_scale` and `omega_noise_scale` multiplied by the tracks' `length_noise_scale` where
+    `FitParams.correlated_noise` asks for it and the factor is 1.3 or more.
+
+    Parameters
+    ----------
+    tracks : list of (particle, rodtype, frames, p1, p2)
+        All tracks of the drop, as `tracks_of` gives them.
+    params : FitParams
+        The parameters asked for (recorded in the ``fit_*`` attrs).
 
     Returns
     -------
@@ -934,7 +967,8 @@ def params_for(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]
         ``/fit`` attrs: ``length_noise_scale`` (the measured factor, NaN when not measured),
         ``noise_scale_used`` (the three factors the centres were fitted with) and ``omega_noise_scale_used``.
     """
-    factor = length_noise_scale(tracks) if params.correlated_noise else math.nan
+    factor = (length_noise_scale(tracks, length_tolerance=params.length_tolerance) if params.correlated_noise
+              else math.nan)
     prm = params
     if factor >= _CORR_MIN_SCALE:
         ns = params.noise_scale
@@ -1126,8 +1160,9 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     -------
     dict
         Summary: tracks, rows, collisions per kind, the residual noise scale per axis
-        (`residual_noise_scale`), the noise factor measured on the rod lengths (`length_noise_scale`) and the
-        noise scale the tracks were fitted with (`noise_scale_used`).
+        (`residual_noise_scale`), the noise factor measured on the rod lengths (`length_noise_scale`), the
+        noise scale the tracks were fitted with (`noise_scale_used`) and whether the factor was applied
+        (`noise_factor_applied`).
 
     Raises
     ------
@@ -1143,8 +1178,17 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     if not np.any(np.asarray(rods["particle"]) >= 0):
         raise FitError(f"{path}: /rods has no tracked rows (particle >= 0); run `rodtrack track` first")
     fit, coll = fit_rods(rods, exp, params=prm, collision_params=cprm, workers=workers, quiet=quiet)
-    attrs = {"stage": "fit", **{f"fit_{k}": v for k, v in asdict(prm).items()},
-             **{f"collision_{k}": v for k, v in asdict(cprm).items()}}
+    return write_fit(path, fit, coll, prm, cprm, force=force)
+
+
+def write_fit(path: str | os.PathLike, fit: Table, coll: Table, params: FitParams, collision_params: CollisionParams,
+              *, force: bool = False) -> dict:
+    """Write the ``/fit`` and ``/collisions`` of a drop in one atomic write, with the parameters asked for in
+    their attrs (``stage``, ``fit_*``, ``collision_*``; `fit_rods` or `assemble` + `params_for` put the rest),
+    and return the summary of `fit_file` (the last step of `fit_file` and of the pipeline's cluster fit).
+    """
+    attrs = {"stage": "fit", **{f"fit_{k}": v for k, v in asdict(params).items()},
+             **{f"collision_{k}": v for k, v in asdict(collision_params).items()}}
     fit.attrs.update(attrs)
     coll.attrs.update(attrs)
     store.write_tables(path, {"fit": fit, "collisions": coll}, force=force)
@@ -1152,4 +1196,6 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     return {"tracks": int(len(np.unique(fit["particle"]))) if len(fit) else 0, "rows": len(fit),
             "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0)),
             "residual_noise_scale": list(fit.attrs["residual_noise_scale"]),
-            "length_noise_scale": fit.attrs["length_noise_scale"], "noise_scale_used": fit.attrs["noise_scale_used"]}
+            "length_noise_scale": fit.attrs["length_noise_scale"], "noise_scale_used": fit.attrs["noise_scale_used"],
+            "noise_factor_applied": bool(np.any(np.asarray(fit.attrs["noise_scale_used"]) != np.broadcast_to(
+                np.asarray(params.noise_scale, dtype=np.float64), (3,))))}

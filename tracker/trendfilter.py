@@ -339,7 +339,7 @@ def _solve_fast(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int,
 
 def _solve_interior(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int) -> np.ndarray:
     """The full-size interior-point method to the final tolerance (the fast path's last resort); where it
-    stalls short of `_STALL_GAP`, the cvxpy + Clarabel reference solves the problem instead.
+    stalls at a relative gap above `_STALL_GAP`, the cvxpy + Clarabel reference solves the problem instead.
     """
     from tracker import _tf_kernels as kern
 
@@ -432,8 +432,11 @@ def _solve_cvxpy(y: np.ndarray, m: np.ndarray, lw: np.ndarray, order: int) -> np
     ym.value = y * sq[:, None]
     sqm.value = sq[:, None]
     lwp.value = lw
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=_CLARABEL_TOL, tol_gap_rel=_CLARABEL_TOL,
-               tol_feas=_CLARABEL_TOL, max_iter=200)
+    try:
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=_CLARABEL_TOL, tol_gap_rel=_CLARABEL_TOL,
+                   tol_feas=_CLARABEL_TOL, max_iter=200)
+    except cp.error.SolverError as exc:
+        raise TrendFilterError(f"trend filter: cvxpy/Clarabel failed ({exc})") from None
     if prob.status not in ("optimal", "optimal_inaccurate") or X.value is None:
         raise TrendFilterError(f"trend filter: cvxpy/Clarabel ended with status {prob.status!r}")
     return np.array(X.value)

@@ -505,12 +505,32 @@ def test_length_noise_scale_tells_persisting_errors_from_white_noise():
     assert abs(scale(0.6, drop=0.15) / want - 1) < 0.15
     assert math.isnan(fit_mod.length_noise_scale([(s, 1, *ends_apart_track(s, 0.6)) for s in range(4)]))
     assert math.isnan(fit_mod.length_noise_scale([(s, 1, *ends_apart_track(s, 0.6, n=30)) for s in range(8)]))
+    with pytest.raises(FitError, match="window"):
+        fit_mod.length_noise_scale([], window=0)
+
+
+def test_wrong_ends_in_white_noise_do_not_read_as_persisting_errors():
+    """White endpoint noise (0.3 mm) with runs of 3 frames whose end 2 is 3 mm short, 6 % of the rows: counted,
+    those rows would put the factor above the 1.3 from which it is applied; the rows the fit leaves out for
+    their length are left out of the measurement too (the stage's factor stays about 1)."""
+    rng = np.random.default_rng(7)
+    tracks = []
+    for s in range(20):
+        frames, p1, p2, _, _ = rotating_rod(n=300, w=0.0, seed=s, noise=3e-4)
+        u = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1)[:, None]
+        for a in rng.choice(np.arange(10, 290, 5), size=6, replace=False):
+            p2[a:a + 3] -= 0.003 * u[a:a + 3]
+        tracks.append((s, 1, frames, p1, p2))
+    assert fit_mod.length_noise_scale(tracks) > 1.3
+    assert 0.9 < fit_mod.length_noise_scale(tracks, length_tolerance=0.15) < 1.1
+    _, info = fit_mod.params_for(tracks, FitParams())
+    assert info["noise_scale_used"] == [1.0, 1.0, 1.0] and info["length_noise_scale"] < 1.1
 
 
 def test_fit_rods_scales_the_noise_by_the_length_factor():
     """Tracks whose ends carry persisting errors are fitted with the noise times the factor measured on their
     lengths: one kink each instead of tens; white errors keep scale 1 (the fit is the one with
-    correlated_noise off), and so do the DEM tests."""
+    correlated_noise off), and so do the DEM tests (test_fit_dem.py)."""
     def rods_of(rho):
         rows = [ends_apart_track(s, rho) for s in range(8)]
         return Table({"frame": np.concatenate([r[0] for r in rows]),
@@ -528,7 +548,7 @@ def test_fit_rods_scales_the_noise_by_the_length_factor():
     np.testing.assert_allclose(used.noise_scale, (k, 2 * k, k))
     assert used.omega_noise_scale == pytest.approx(0.5 * k)
     for _, _, fr, a, b in tracks:
-        n_white = len(fit_track(fr, a, b, fps=FPS, params=FitParams(correlated_noise=False)).kink_frames)
+        n_white = len(fit_track(fr, a, b, fps=FPS).kink_frames)   # fit_track fits with what it is given
         n_scaled = len(fit_track(fr, a, b, fps=FPS, params=FitParams(noise_scale=k)).kink_frames)
         assert n_white >= 6 and n_scaled <= 2, (n_white, n_scaled)
     white = rods_of(0.0)
@@ -538,6 +558,27 @@ def test_fit_rods_scales_the_noise_by_the_length_factor():
     np.testing.assert_array_equal(f1["velocity"], f0["velocity"])
     np.testing.assert_array_equal(c1["frame"], c0["frame"])
     assert math.isnan(f0.attrs["length_noise_scale"])
+
+
+def test_cli_fit_prints_the_noise_factor(tmp_path, capsys):
+    """`rodtrack fit` (without --quiet) says the factor it measured and the scale it fitted with, and that
+    --white-noise leaves it out."""
+    rows = [ends_apart_track(s, 0.6) for s in range(6)]
+    n = sum(len(r[0]) for r in rows)
+    rods = Table({"frame": np.concatenate([r[0] for r in rows]).astype(np.int32),
+                  "particle": np.repeat(np.arange(6), [len(r[0]) for r in rows]).astype(np.int32),
+                  "color": np.zeros(n, np.int16), "rodtype": np.ones(n, np.int16),
+                  "p1": np.concatenate([r[1] for r in rows]), "p2": np.concatenate([r[2] for r in rows]),
+                  "reproj_err": np.zeros(n, np.float32), "det": -np.ones((n, 2), np.int32)})
+    path = tmp_path / "exp.h5"
+    store.create(path, mixture(), tables={"rods": rods})
+    assert main(["fit", str(path)]) == 0
+    out = capsys.readouterr().out
+    k = store.read_table(path, "fit").attrs["length_noise_scale"]
+    assert k > 1.3 and f"noise factor from the rod lengths {k:.2f} (white noise 1, applied from 1.3)" in out
+    assert f"noise scale {k:.2f} / {k:.2f} / {k:.2f}" in out
+    assert main(["fit", str(path), "--white-noise"]) == 0
+    assert "noise factor" not in capsys.readouterr().out
 
 
 def test_omega_noise_scale_weighs_the_angular_velocity_jumps():
@@ -565,6 +606,10 @@ def test_rows_with_a_wrong_rod_length_are_left_out():
     frames, p1, p2, vel, _ = rotating_rod(n=150, w=0.0, seed=3)
     clean = fit_mod._length_outliers(p1, p2, fit_mod._measured(p1, p2), 0.15)
     assert not clean.any()
+    # 1 mm endpoint noise on a 1 cm rod: 15 % of the length is one standard deviation of it, and the 5 robust
+    # standard deviations keep every row
+    _, q1, q2, _, _ = rotating_rod(n=150, w=0.0, seed=3, noise=1e-3)
+    assert fit_mod._length_outliers(q1, q2, fit_mod._measured(q1, q2), 0.15).sum() == 0
     u = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1)[:, None]
     bad = p2.copy()
     bad[60:63] -= 0.003 * u[60:63]
@@ -719,7 +764,7 @@ def test_cli_fit_and_its_errors(exp_file, tmp_path, capsys):
     assert main(["fit", str(exp_file), "-q", "--jump-ratio", "0", "--excursion-ratio", "6"]) == 0
     attrs = store.read_table(exp_file, "fit").attrs
     assert attrs["fit_jump_ratio"] == 0.0 and attrs["fit_excursion_ratio"] == 6.0
-    assert attrs["fit_correlated_noise"] is True or attrs["fit_correlated_noise"] == 1
+    assert attrs["fit_correlated_noise"] is True
     assert main(["fit", str(exp_file), "-q", "--white-noise", "--length-tolerance", "0"]) == 0
     attrs = store.read_table(exp_file, "fit").attrs
     assert not attrs["fit_correlated_noise"] and math.isnan(attrs["length_noise_scale"])

@@ -91,6 +91,15 @@ def fitted(drop):
 
 
 @pytest.mark.parametrize("noise", [1e-4, 2e-4, 3e-4])
+def test_white_noise_is_fitted_as_white(fitted, noise):
+    """The stage's noise factor from the rod lengths (`FitParams.correlated_noise`) reads the simulator's white
+    endpoint noise as white (0.90–1.09 over the draws measured): the drop is fitted at noise scale 1."""
+    fit = fitted[noise][0]
+    assert 0.85 < fit.attrs["length_noise_scale"] < 1.15
+    assert fit.attrs["noise_scale_used"] == [1.0, 1.0, 1.0] and fit.attrs["omega_noise_scale_used"] == 1.0
+
+
+@pytest.mark.parametrize("noise", [1e-4, 2e-4, 3e-4])
 def test_centre_velocity_error_away_from_collisions(fitted, noise):
     _, _, vm, _ = fitted[noise]
     print(f"noise {noise * 1e3:.1f} mm: velocity RMSE {vm.velocity_rmse:.4f} of the mean speed "

@@ -289,10 +289,12 @@ def test_process_options_reach_the_stages():
     args = build_parser().parse_args(["process", "a", "b", "--calib", "c.json", "--out", "e.h5", "--memory", "7",
                                       "--kink-cost", "9", "--wall-tol", "0.003", "--min-rod-length", "20",
                                       "--no-joint", "--two-ends-only", "--frames-range", "5:50", "--bootstrap", "0",
-                                      "--from", "track", "--correct-pairings"])
+                                      "--from", "track", "--correct-pairings", "--white-noise",
+                                      "--length-tolerance", "0.2"])
     kw = options_from_args(args)
     assert kw["track"].memory == 7 and kw["track"].correct_pairings is True
     assert kw["fit"].kink_cost == 9 and kw["fit"].omega_kink_cost == 12
+    assert kw["fit"].correlated_noise is False and kw["fit"].length_tolerance == 0.2
     assert kw["collisions"].wall_tol == 0.003
     assert kw["detect"].min_length == 20 and kw["detect"].frame_range == (5, 50)
     assert kw["reconstruct"].joint is False and kw["reconstruct"].one_end is False

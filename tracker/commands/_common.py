@@ -68,8 +68,9 @@ def add_fit_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -
                         help="kinks a few frames apart whose velocity changes cancel, this many times faster than "
                              "the rod around them, are a measurement error: left out or split (default 2.5; 0: off)")
     parser.add_argument("--length-tolerance", type=float, default=None,
-                        help="rows whose rod length is off the track's median by more than this fraction are left "
-                             "out of the fit (an end found wrong; default 0.15; 0: off)")
+                        help="rows whose rod length is off the track's median by more than this fraction (and 5 "
+                             "robust standard deviations) are left out of the fit (an end found wrong; tracks of "
+                             "10 rows or more; default 0.15; 0: off)")
     parser.add_argument("--wall-tol", type=float, default=None,
                         help="largest end-cap gap to a wall for a wall collision, m; default 0.0025")
 

@@ -37,8 +37,9 @@ def run(args: argparse.Namespace) -> int:
               f"({summary['wall']} wall, {summary['particle']} particle) -> {path}")
         k, used, g = summary["length_noise_scale"], summary["noise_scale_used"], summary["residual_noise_scale"]
         if k == k:
-            print(f"fit: noise factor from the rod lengths {k:.2f} (white noise 1, applied from 1.3): centres "
-                  "fitted with noise scale " + " / ".join(f"{x:.2f}" for x in used) + " (x / y / z)")
+            print(f"fit: noise factor from the rod lengths {k:.2f} (white noise 1, applied from 1.3"
+                  + ("" if summary["noise_factor_applied"] else ": not applied") + "): centres fitted with noise "
+                  "scale " + " / ".join(f"{x:.2f}" for x in used) + " (x / y / z)")
         if all(x == x for x in g):
             print("fit: residual noise scale " + " / ".join(f"{x:.2f}" for x in g) + " (x / y / z, in units of the "
                   "white-noise level; white noise about 0.9)")

@@ -659,15 +659,7 @@ def _fit_on_cluster(run: _Run, params, cprm) -> dict:
         results.sort(key=lambda r: r[0])
     fit, coll = fitmod.assemble(results, exp, params=used, collision_params=cprm)
     fit.attrs.update(info)
-    attrs = {"stage": "fit", **{f"fit_{k}": v for k, v in asdict(params).items()},
-             **{f"collision_{k}": v for k, v in asdict(cprm).items()}}
-    fit.attrs.update(attrs)
-    coll.attrs.update(attrs)
-    store.write_tables(run.out, {"fit": fit, "collisions": coll}, force=run.force)
-    kinds = np.asarray(coll["kind"])
-    return {"tracks": int(len(np.unique(fit["particle"]))) if len(fit) else 0, "rows": len(fit),
-            "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0)),
-            "length_noise_scale": info["length_noise_scale"]}
+    return fitmod.write_fit(run.out, fit, coll, params, cprm, force=run.force)
 
 
 def _stage_fit(run: _Run, params, cprm) -> StageRun:
@@ -696,9 +688,10 @@ def _stage_fit(run: _Run, params, cprm) -> StageRun:
     seconds = time.perf_counter() - t0
     run.save("fit", key, run.fps("fit", "collisions"), inputs, seconds)
     k = s["length_noise_scale"]
-    factor = f", noise factor {k:.2f} from the rod lengths" if k == k else ""
+    factor = "" if k != k else f", noise factor {k:.2f} from the rod lengths" + (
+        "" if s["noise_factor_applied"] else " (not applied)")
     return StageRun("fit", "ran", seconds, f"{s['tracks']} tracks, {s['rows']} rows, {s['collisions']} collisions "
-                                           f"({s['particle']} particle, {s['wall']} wall{factor}) -> /fit, /collisions")
+                                           f"({s['particle']} particle, {s['wall']} wall){factor} -> /fit, /collisions")
 
 
 def _stage_analyze(run: _Run, opts: AnalyzeOptions, report: Path) -> StageRun:
@@ -761,7 +754,7 @@ def process(cam1: str | os.PathLike | None, cam2: str | os.PathLike | None, *,
     detect, reconstruct, track, analyze : options of the stages, optional
     fit : tracker.fit.FitParams, optional
     collisions : tracker.collisions.CollisionParams, optional
-        Options of the fit stage (``rodtrack fit``: --solver, --kink-cost, --omega-kink-cost, --wall-tol).
+        Options of the fit stage (``rodtrack fit``'s options: `tracker.commands._common.add_fit_options`).
     start : str, optional
         Run from this stage on (the stages before it are left as they are); it and every later stage run
         even when up to date.
