@@ -1309,6 +1309,10 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
         events = store.read_table(path, "collisions") if store.has_group(path, "collisions") else None
         ana = analyze(exp, st, events, source="fit", spin_known=False, t_min=t_min, t_max=t_max, n_boot=n_boot,
                       seed=seed, bin_width=bin_width)
+        if fit.attrs.get("noise_factor_applied") is True:
+            ana.notes.append(f"the fit took the measurement errors as persisting over frames: noise level × "
+                             f"{fit.attrs['length_noise_scale']:.2f}, the factor measured on the rod lengths "
+                             "(`rodtrack fit --white-noise` takes them as white)")
         if len(short):
             ana.notes.append(f"{len(short)} tracks seen for {min_track_time:g} s or less ({int(gone.sum())} rows) were "
                              "left out (min_track_time)")

@@ -965,7 +965,8 @@ def params_for(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]
     FitParams
     dict
         ``/fit`` attrs: ``length_noise_scale`` (the measured factor, NaN when not measured),
-        ``noise_scale_used`` (the three factors the centres were fitted with) and ``omega_noise_scale_used``.
+        ``noise_factor_applied``, ``noise_scale_used`` (the three factors the centres were fitted with) and
+        ``omega_noise_scale_used``.
     """
     factor = (length_noise_scale(tracks, length_tolerance=params.length_tolerance) if params.correlated_noise
               else math.nan)
@@ -975,8 +976,8 @@ def params_for(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]
         prm = replace(params, noise_scale=tuple(float(x) * factor for x in ns) if isinstance(ns, tuple)
                       else float(ns) * factor, omega_noise_scale=params.omega_noise_scale * factor)
     used = np.broadcast_to(np.asarray(prm.noise_scale, dtype=np.float64), (3,))
-    return prm, {"length_noise_scale": factor, "noise_scale_used": [float(x) for x in used],
-                 "omega_noise_scale_used": float(prm.omega_noise_scale)}
+    return prm, {"length_noise_scale": factor, "noise_factor_applied": bool(factor >= _CORR_MIN_SCALE),
+                 "noise_scale_used": [float(x) for x in used], "omega_noise_scale_used": float(prm.omega_noise_scale)}
 
 
 def tracks_of(rods: Table) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
@@ -1197,5 +1198,4 @@ def write_fit(path: str | os.PathLike, fit: Table, coll: Table, params: FitParam
             "collisions": len(coll), "wall": int(np.sum(kinds == 1)), "particle": int(np.sum(kinds == 0)),
             "residual_noise_scale": list(fit.attrs["residual_noise_scale"]),
             "length_noise_scale": fit.attrs["length_noise_scale"], "noise_scale_used": fit.attrs["noise_scale_used"],
-            "noise_factor_applied": bool(np.any(np.asarray(fit.attrs["noise_scale_used"]) != np.broadcast_to(
-                np.asarray(params.noise_scale, dtype=np.float64), (3,))))}
+            "noise_factor_applied": bool(fit.attrs["noise_factor_applied"])}

@@ -577,8 +577,13 @@ def test_cli_fit_prints_the_noise_factor(tmp_path, capsys):
     k = store.read_table(path, "fit").attrs["length_noise_scale"]
     assert k > 1.3 and f"noise factor from the rod lengths {k:.2f} (white noise 1, applied from 1.3)" in out
     assert f"noise scale {k:.2f} / {k:.2f} / {k:.2f}" in out
+    from tracker.analysis import analyze_file
+
+    note = f"noise level × {k:.2f}, the factor measured on the rod lengths"
+    assert any(note in n for n in analyze_file(path, n_boot=0).notes)   # the report says it too
     assert main(["fit", str(path), "--white-noise"]) == 0
     assert "noise factor" not in capsys.readouterr().out
+    assert not any("rod lengths" in n for n in analyze_file(path, n_boot=0).notes)
 
 
 def test_omega_noise_scale_weighs_the_angular_velocity_jumps():
