@@ -39,6 +39,50 @@ def max_speed(args: argparse.Namespace) -> float | None:
     return args.max_speed or None
 
 
+def add_match_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """The stereo-matching options of ``rodtrack reconstruct`` and ``rodtrack process`` (read --cams with
+    `camera_pair` and --image-size with `image_size`).
+    """
+    parser.add_argument("--world", default=None, help="ParticleTracking world transform JSON")
+    parser.add_argument("--cams", default=None, help="the two cameras, camera 1 first, e.g. cam1,cam2")
+    parser.add_argument("--joint", action=argparse.BooleanOptionalAction, default=True,
+                        help="use the previous frame's 3D rods to resolve ambiguous matches (--no-joint: each "
+                             "frame on its own)")
+    parser.add_argument("--gate", type=float, default=6.0, metavar="PX",
+                        help="epipolar gate per endpoint (Sampson distance, ideal px)")
+    parser.add_argument("--no-match-cost", type=float, default=40.0, metavar="PX",
+                        help="cost of leaving a pair of rods unmatched (px of summed reprojection error)")
+    parser.add_argument("--two-ends-only", action="store_true",
+                        help="match only rods whose two views agree on both ends (no one-end pass for a view "
+                             "shortened by an occluding rod)")
+    parser.add_argument("--image-size", default=None, metavar="WxH",
+                        help="image size for calibration formats that do not store it (default 1280x960)")
+
+
+def camera_pair(text: str | None) -> tuple[str, str] | None:
+    """Parse ``--cams`` (two camera names separated by a comma)."""
+    if not text:
+        return None
+    cams = tuple(c.strip() for c in text.split(","))
+    if len(cams) != 2:
+        raise ValueError(f"--cams: expected two camera names separated by a comma, got {text!r}")
+    return cams
+
+
+def image_size(text: str | None) -> tuple[int, int] | None:
+    """Parse ``--image-size`` (``WxH``, positive integers)."""
+    if text is None:
+        return None
+    w, sep, h = text.lower().partition("x")
+    try:
+        size = (int(w), int(h))
+    except ValueError:
+        size = None
+    if not sep or size is None or min(size) <= 0:
+        raise ValueError(f"--image-size: expected WxH with positive integers, got {text!r}")
+    return size
+
+
 def add_fit_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     """The fit options of ``rodtrack fit`` and ``rodtrack process`` (read them with `fit_params` and
     `collision_params`).

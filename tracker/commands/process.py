@@ -7,11 +7,14 @@ from typing import Any
 
 from tracker.commands._common import (
     add_fit_options,
+    add_match_options,
     add_max_speed,
+    camera_pair,
     collision_params,
     existing_file,
     fit_params,
     frame_range,
+    image_size,
     max_speed,
 )
 
@@ -63,20 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--tips", action="store_true",
                    help="report the projected tips of the capsules instead of the silhouette's ends")
     g = p.add_argument_group("reconstruct (rodtrack reconstruct)")
-    g.add_argument("--world", default=None, help="ParticleTracking world transform JSON")
-    g.add_argument("--cams", default=None, help="camera names of CAM1 and CAM2, e.g. cam1,cam2")
-    g.add_argument("--joint", action=argparse.BooleanOptionalAction, default=True,
-                   help="use the previous frame's 3D rods to resolve ambiguous matches (--no-joint: each frame "
-                        "on its own)")
-    g.add_argument("--gate", type=float, default=6.0, metavar="PX",
-                   help="epipolar gate per endpoint (Sampson distance, ideal px)")
-    g.add_argument("--no-match-cost", type=float, default=40.0, metavar="PX",
-                   help="cost of leaving a pair of rods unmatched (px of summed reprojection error)")
-    g.add_argument("--two-ends-only", action="store_true",
-                   help="match only rods whose two views agree on both ends (no one-end pass for a view "
-                        "shortened by an occluding rod)")
-    g.add_argument("--image-size", default=None, metavar="WxH",
-                   help="image size for calibration formats that do not store it (default 1280x960)")
+    add_match_options(g)
     g = p.add_argument_group("track (rodtrack track)")
     g.add_argument("--memory", type=int, default=30, help="frames a track may be missing")
     add_max_speed(g)
@@ -99,12 +89,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="leave out measured tracks seen (3D rods) for S seconds or less (mostly ghosts); 0: keep all")
 
 
-def _image_size(text: str | None) -> tuple[int, int] | None:
-    from tracker.commands.reconstruct import _size
-
-    return _size(text)
-
-
 def _experiment(path: str | None):
     """The experiment of --experiment: a JSON description or the /config of an experiment file."""
     if path is None:
@@ -123,11 +107,6 @@ def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
     from tracker.config import load_palette
     from tracker.pipeline import AnalyzeOptions, DetectOptions, ReconstructOptions, TrackOptions
 
-    cams = None
-    if args.cams:
-        cams = tuple(c.strip() for c in args.cams.split(","))
-        if len(cams) != 2:
-            raise ValueError(f"--cams: expected two camera names separated by a comma, got {args.cams!r}")
     return {
         "calib": args.calib,
         "out": args.out,
@@ -137,9 +116,10 @@ def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "detect": DetectOptions(method=args.method, model=args.model, expected=args.expected,
                                 min_length=args.min_rod_length, max_length=args.max_length, tips=args.tips,
                                 frame_range=frame_range(args.frame_range)),
-        "reconstruct": ReconstructOptions(world=args.world, cams=cams, joint=args.joint, gate=args.gate,
-                                          no_match_cost=args.no_match_cost, one_end=not args.two_ends_only,
-                                          image_size=_image_size(args.image_size)),
+        "reconstruct": ReconstructOptions(world=args.world, cams=camera_pair(args.cams), joint=args.joint,
+                                          gate=args.gate, no_match_cost=args.no_match_cost,
+                                          one_end=not args.two_ends_only,
+                                          image_size=image_size(args.image_size)),
         "track": TrackOptions(memory=args.memory, max_speed=max_speed(args), min_length=args.min_length,
                               correct_pairings=args.correct_pairings, single_view=args.single_view),
         "fit": fit_params(args),

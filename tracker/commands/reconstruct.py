@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from tracker.commands._common import existing_file
+from tracker.commands._common import add_match_options, camera_pair, existing_file, image_size
 
 HELP = "triangulate and stereo-match the detections into 3D rods"
 DESCRIPTION = """\
@@ -20,34 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Register the options of ``rodtrack reconstruct``."""
     p.add_argument("exp", help="experiment file with /detections")
     p.add_argument("--calib", required=True, help="calibration (native, ParticleTracking or OpenCV)")
-    p.add_argument("--world", default=None, help="ParticleTracking world transform JSON")
-    p.add_argument("--cams", default=None, help="cameras to use, e.g. cam1,cam2")
-    p.add_argument("--joint", action=argparse.BooleanOptionalAction, default=True,
-                   help="use the previous frame's 3D rods to resolve ambiguous matches (--no-joint: each frame "
-                        "on its own)")
+    add_match_options(p)
     p.add_argument("--force", action="store_true", help="replace hand-corrected /rods")
-    p.add_argument("--gate", type=float, default=6.0, metavar="PX",
-                   help="epipolar gate per endpoint (Sampson distance, ideal px)")
-    p.add_argument("--no-match-cost", type=float, default=40.0, metavar="PX",
-                   help="cost of leaving a pair of rods unmatched (px of summed reprojection error)")
-    p.add_argument("--two-ends-only", action="store_true",
-                   help="match only rods whose two views agree on both ends (no one-end pass for a view "
-                        "shortened by an occluding rod)")
-    p.add_argument("--image-size", default=None, metavar="WxH",
-                   help="image size for calibration formats that do not store it (default 1280x960)")
-
-
-def _size(text: str | None) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    w, sep, h = text.lower().partition("x")
-    try:
-        size = (int(w), int(h))
-    except ValueError:
-        size = None
-    if not sep or size is None or min(size) <= 0:
-        raise ValueError(f"--image-size: expected WxH with positive integers, got {text!r}")
-    return size
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,11 +31,10 @@ def run(args: argparse.Namespace) -> int:
 
     exp = existing_file(args.exp, "experiment file")
     calib = existing_file(args.calib, "calibration file")
-    cams = [c.strip() for c in args.cams.split(",")] if args.cams else None
-    if cams is not None and len(cams) != 2:
-        raise ValueError(f"--cams: expected two camera names separated by a comma, got {args.cams!r}")
+    pair = camera_pair(args.cams)
+    cams = list(pair) if pair else None
     world = str(existing_file(args.world, "world transform")) if args.world else None
-    rig = load_calibration(calib, world=world, size=_size(args.image_size))
+    rig = load_calibration(calib, world=world, size=image_size(args.image_size))
     options = MatchOptions(gate_px=args.gate, no_match_cost=args.no_match_cost, one_end=not args.two_ends_only)
     attrs = {"source": str(calib), "world": world or "", "units": "m"}
     rods = reconstruct_experiment(exp, rig, cams=cams, joint=args.joint, options=options, workers=args.workers,
