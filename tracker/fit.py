@@ -60,6 +60,7 @@ __all__ = [
     "length_noise_scale",
     "moving_average",
     "params_for",
+    "read_tracked",
     "residual_noise_scale",
     "track_data",
     "tracks_of",
@@ -1174,12 +1175,27 @@ def fit_file(path: str | os.PathLike, *, params: FitParams | None = None,
     """
     prm = params or FitParams()
     cprm = collision_params or CollisionParams()
+    exp, rods = read_tracked(path)
+    fit, coll = fit_rods(rods, exp, params=prm, collision_params=cprm, workers=workers, quiet=quiet)
+    return write_fit(path, fit, coll, prm, cprm, force=force)
+
+
+def read_tracked(path: str | os.PathLike) -> tuple[Experiment, Table]:
+    """The experiment and the tracked ``/rods`` columns the fit reads (the first step of `fit_file` and of the
+    pipeline's cluster fit).
+
+    Raises
+    ------
+    StoreError
+        Not an experiment file, or no ``/rods``.
+    FitError
+        ``/rods`` holds no tracked rows.
+    """
     exp = store.read_experiment(path)
     rods = store.read_table(path, "rods", columns=["frame", "particle", "rodtype", "p1", "p2"])
     if not np.any(np.asarray(rods["particle"]) >= 0):
         raise FitError(f"{path}: /rods has no tracked rows (particle >= 0); run `rodtrack track` first")
-    fit, coll = fit_rods(rods, exp, params=prm, collision_params=cprm, workers=workers, quiet=quiet)
-    return write_fit(path, fit, coll, prm, cprm, force=force)
+    return exp, rods
 
 
 def write_fit(path: str | os.PathLike, fit: Table, coll: Table, params: FitParams, collision_params: CollisionParams,

@@ -638,14 +638,9 @@ def _stage_track(run: _Run, opts: TrackOptions) -> StageRun:
 
 def _fit_on_cluster(run: _Run, params, cprm) -> dict:
     """`tracker.fit.fit_file` with the tracks fitted on the Dask cluster (same tables, row for row)."""
-    import numpy as np
-
     from tracker import fit as fitmod
 
-    exp = store.read_experiment(run.out)
-    rods = store.read_table(run.out, "rods", columns=["frame", "particle", "rodtype", "p1", "p2"])
-    if not np.any(np.asarray(rods["particle"]) >= 0):
-        raise fitmod.FitError(f"{run.out}: /rods has no tracked rows (particle >= 0); run `rodtrack track` first")
+    exp, rods = fitmod.read_tracked(run.out)
     # the per-track steps of tracker.fit.fit_rods, with the batches sent to the cluster
     tracks = fitmod.tracks_of(rods)
     used, info = fitmod.params_for(tracks, params)
