@@ -939,8 +939,10 @@ def length_noise_scale(tracks: Iterable[tuple[int, int, np.ndarray, np.ndarray, 
         on = np.zeros(len(g), bool)
         g[f - f[0]] = np.linalg.norm(p2[good] - p1[good], axis=1)
         on[f - f[0]] = True
+        if len(g) < 2 * window + 1:
+            continue
         sigma = float(noise_level(g, mask=on, order=2)[0])
-        if len(g) < 2 * window + 1 or not sigma > 0:
+        if not sigma > 0:
             continue
         z = _kink_statistic(g, on, window)
         if len(z) >= 10:
