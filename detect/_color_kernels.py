@@ -324,10 +324,11 @@ def chamfer_distance(mask, out):
 
 
 @njit(cache=True, nogil=True)
-def class_ridge(labels, start, xs, ys, lbl, floor):
-    """The ridge values (`ridge_values`) of the distance transform of ``labels == lbl`` from the boxes of the
-    class's pixels in each component (`label_runs`) that holds it, without the class's frame-wide box; a
-    component's ridge pixels are those of its own pixel list (the box may hold parts of others).
+def class_ridges(labels, start, xs, ys, lbls, floor):
+    """The ridge values (`ridge_values`) of the distance transform of ``labels == lbl`` for each class of
+    `lbls`, from the boxes of the class's pixels in each component (`label_runs`) that holds it, without the
+    class's frame-wide box; a component's ridge pixels are those of its own pixel list (the box may hold
+    parts of others). One pass over the components' pixels finds every class's count and box.
 
     A pixel of component C lies nearer (in the chamfer metric, which is at least the larger coordinate
     difference) to a pixel off the mask inside C's box grown by 1 px than to any pixel outside it (along a
@@ -336,60 +337,90 @@ def class_ridge(labels, start, xs, ys, lbl, floor):
     deep has its 8 neighbours on the mask, so components with fewer than 9 pixels of the class have none
     (`floor` must be > 1.4).
 
+    Parameters
+    ----------
+    lbls : (L,) int64
+        Distinct classes.
+
     Returns
     -------
     values : (R,) float32
-        Ridge values of the class, component by component (each in raster order).
-    count : int
-        Pixels of the class in the components.
+        Ridge values, class by class in the order of `lbls`, each class's component by component (each in
+        raster order).
+    offsets : (L + 1,) int64
+        Class q's values are ``values[offsets[q]:offsets[q + 1]]``.
+    counts : (L,) int64
+        Pixels of each class in the components.
     """
     h, w = labels.shape
     k = start.shape[0] - 1
+    nl = lbls.shape[0]
+    slot = np.full(256, -1, np.int64)
+    for q in range(nl):
+        slot[lbls[q]] = q
     parts = []
-    total = 0
+    owner = []
+    counts = np.zeros(nl, np.int64)
+    cnt = np.zeros(nl, np.int64)
+    box = np.empty((nl, 4), np.int64)
     for comp in range(k):
-        cnt = 0
-        # the box of the component's pixels of the class: the argument above holds for it too (along a row
-        # or column from a pixel of the class, the first pixel that is not of the class in the component is
-        # off the mask, and one past the box is of the component only if it is not of the class)
-        x0 = w
-        x1 = -1
-        y0 = h
-        y1 = -1
+        # the box of the component's pixels of each class: the argument above holds for it too (along a
+        # row or column from a pixel of the class, the first pixel that is not of the class in the
+        # component is off the mask, and one past the box is of the component only if it is not of the class)
+        cnt[:] = 0
+        for q in range(nl):
+            box[q, 0] = w
+            box[q, 1] = -1
+            box[q, 2] = h
+            box[q, 3] = -1
         for i in range(start[comp], start[comp + 1]):
-            if labels[ys[i], xs[i]] == lbl:
-                cnt += 1
-                x0 = min(x0, xs[i])
-                x1 = max(x1, xs[i])
-                y0 = min(y0, ys[i])
-                y1 = max(y1, ys[i])
-        total += cnt
-        if cnt < 9:
-            continue
-        ya = max(y0 - 2, 0)
-        yb = min(y1 + 3, h)
-        xa = max(x0 - 2, 0)
-        xb = min(x1 + 3, w)
-        m = np.empty((yb - ya, xb - xa), np.uint8)
-        for y in range(ya, yb):
-            for x in range(xa, xb):
-                m[y - ya, x - xa] = 1 if labels[y, x] == lbl else 0
-        dt = np.empty(m.shape, np.float32)
-        chamfer_distance(m, dt)
-        own = np.zeros(m.shape, np.int32)
-        for i in range(start[comp], start[comp + 1]):
-            if ya <= ys[i] < yb and xa <= xs[i] < xb:
-                own[ys[i] - ya, xs[i] - xa] = 1
-        parts.append(ridge_values_of(dt, own, 1, floor))
-    n = 0
-    for q in parts:
-        n += q.shape[0]
-    out = np.empty(n, np.float32)
-    n = 0
-    for q in parts:
-        out[n:n + q.shape[0]] = q
-        n += q.shape[0]
-    return out, total
+            q = slot[labels[ys[i], xs[i]]]
+            if q >= 0:
+                cnt[q] += 1
+                box[q, 0] = min(box[q, 0], xs[i])
+                box[q, 1] = max(box[q, 1], xs[i])
+                box[q, 2] = min(box[q, 2], ys[i])
+                box[q, 3] = max(box[q, 3], ys[i])
+        for q in range(nl):
+            counts[q] += cnt[q]
+            if cnt[q] < 9:
+                continue
+            lbl = lbls[q]
+            ya = max(box[q, 2] - 2, 0)
+            yb = min(box[q, 3] + 3, h)
+            xa = max(box[q, 0] - 2, 0)
+            xb = min(box[q, 1] + 3, w)
+            m = np.empty((yb - ya, xb - xa), np.uint8)
+            for y in range(ya, yb):
+                for x in range(xa, xb):
+                    m[y - ya, x - xa] = 1 if labels[y, x] == lbl else 0
+            dt = np.empty(m.shape, np.float32)
+            chamfer_distance(m, dt)
+            own = np.zeros(m.shape, np.int32)
+            for i in range(start[comp], start[comp + 1]):
+                if ya <= ys[i] < yb and xa <= xs[i] < xb:
+                    own[ys[i] - ya, xs[i] - xa] = 1
+            parts.append(ridge_values_of(dt, own, 1, floor))
+            owner.append(q)
+    offsets = np.zeros(nl + 1, np.int64)
+    for j in range(len(parts)):
+        offsets[owner[j] + 1] += parts[j].shape[0]
+    for q in range(nl):
+        offsets[q + 1] += offsets[q]
+    out = np.empty(offsets[nl], np.float32)
+    fill = offsets[:nl].copy()
+    for j in range(len(parts)):
+        q = owner[j]
+        out[fill[q]:fill[q] + parts[j].shape[0]] = parts[j]
+        fill[q] += parts[j].shape[0]
+    return out, offsets, counts
+
+
+@njit(cache=True, nogil=True)
+def class_ridge(labels, start, xs, ys, lbl, floor):
+    """`class_ridges` of one class: (values (R,) float32, count of the class's pixels in the components)."""
+    out, _, counts = class_ridges(labels, start, xs, ys, np.array([lbl], np.int64), floor)
+    return out, counts[0]
 
 
 @njit(cache=True, nogil=True)
@@ -657,24 +688,31 @@ COARSE_POINTS = 300
 
 @njit(cache=True, nogil=True)
 def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
-    """`_scan` over equally spaced `angles` spanning 180° (the coarse pass), with the same result (the first
-    maximum over angle, class slot, bin), that skips the angles where no band can beat the best score.
+    """`_scan_bounded` over equally spaced `angles` spanning 180° (the coarse pass): the angles wrap."""
+    return _scan_bounded(dx, dy, slot, bands, angles, math.pi / angles.shape[0], True, rmax, hist, cum)
+
+
+@njit(cache=True, nogil=True)
+def _scan_bounded(dx, dy, slot, bands, angles, step, wrap, rmax, hist, cum):
+    """`_scan` over `angles` `step` apart (spanning 180° when they `wrap`, the coarse pass; a range of them
+    otherwise, the fine pass), with the same result (the first maximum over angle, class slot, bin), that
+    skips the angles where no band can beat the best score.
 
     The anchors (every `COARSE_ANCHOR`-th angle) are scanned first. A point at distance r <= rmax from the
     centre moves across the lines by at most 2 r sin(|a' - a| / 2) from angle a to a', so a band of nb bins
     at a' holds at most the points of some nb + ceil(4 rmax sin(|a' - a| / 2)) + 1 consecutive bins at a
     (and a band's score is at most its points): each other angle is bounded by its two nearest anchors (the
-    angles wrap at 180°, where the bins only mirror). They are then scanned in the order of their bound,
-    highest first; one whose bound is below the best score (or equal, after the best's angle) is not.
-    When nothing scores above 0 the full sweep of `_scan` runs.
+    angles wrap at 180°, where the bins only mirror; without `wrap` the angles past the last anchor by that
+    one alone). They are then scanned in the order of their bound, highest first; one whose bound is below
+    the best score (or equal, after the best's angle) is not. When nothing scores above 0 the full sweep of
+    `_scan` runs.
     """
     ncls = bands.shape[0]
     n = dx.shape[0]
     na = angles.shape[0]
     per = COARSE_ANCHOR
-    if n == 0 or ncls == 0 or na < 2 * per or na % per != 0:
+    if n == 0 or ncls == 0 or na < 2 * per or (wrap and na % per != 0):
         return _scan(dx, dy, slot, bands, angles, rmax, hist, cum)
-    step = math.pi / na
     nbins = hist.shape[1]
     off = 4 + int(math.ceil(bands.max()))
     flat = hist.reshape(-1)
@@ -684,7 +722,7 @@ def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
     for d in range(1, per):
         wext[d - 1] = int(math.ceil(4.0 * rmax * math.sin(0.5 * d * step) + 1e-6)) + 1
     wmax = np.empty((per - 1, ncls), np.int64)
-    nanch = na // per
+    nanch = (na + per - 1) // per
     amax = np.empty((nanch, per - 1, ncls), np.int64)
     # the best so far: score, offset, class slot and angle index (its angle is angles[best_i])
     best = -1e18
@@ -704,12 +742,15 @@ def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
         if d == 0:
             continue
         jl = ia // per
-        jr = (jl + 1) % nanch
+        jr = (jl + 1) % nanch if wrap else jl + 1
         u = 0
         for c in range(ncls):
             if bands[c] <= 0:
                 continue
-            u = max(u, min(amax[jl, d - 1, c], amax[jr, per - d - 1, c]))
+            if jr < nanch:
+                u = max(u, min(amax[jl, d - 1, c], amax[jr, per - d - 1, c]))
+            else:
+                u = max(u, amax[jl, d - 1, c])
         bound[ia] = u
     order = np.argsort(-bound, kind="mergesort")
     none_e = np.zeros(0, np.int64)
@@ -798,7 +839,7 @@ def _best_line(x, y, cls, sel, cidx, bands):
         dx[j] = x[near[j]] - x0
         dy[j] = y[near[j]] - y0
         sl[j] = cidx[cls[near[j]]]
-    s, a, r, c = _scan(dx, dy, sl, bands, fine, rmax, hist, cum)
+    s, a, r, c = _scan_bounded(dx, dy, sl, bands, fine, math.pi / 360, False, rmax, hist, cum)
     nx = -math.sin(a)
     ny = math.cos(a)
     return s, a, r + x0 * nx + y0 * ny, c
@@ -2041,6 +2082,52 @@ def _join_pieces(p1, p2, lab, npix, wrms, labels, image, bright_min, widths, max
 
 
 # --------------------------------------------------------------------------------------------------------
+# own-class ends (`detect.color._own_run`)
+# --------------------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def own_runs(q1, q2, u, ln, refined, labels, lab, width, top, own_min, out):
+    """The extensions of `detect.color._own_run` (numpy reference: `_color_reference.own_runs`, the former
+    body of that function), into `out` (M, 2): for each rod's ends q1 (backwards along u) and q2 (along u),
+    how far the rod's class `lab` goes on along the axis from 0.5 px past the end (samples 1 px apart up to
+    47.5 px, rounded to pixels, single missing samples bridged), when the end is not free (bits 2 and 4 of
+    `refined`), the first sample is of the class and the stretch is at least max(3, own_min · width) px; the
+    first end only while ln + e1 <= top, the second while ln + e1 + e2 <= top (0 otherwise).
+    """
+    h, w = labels.shape
+    nt = 48
+    own = np.empty(nt, np.bool_)
+    ext = np.zeros(2)
+    for i in range(q1.shape[0]):
+        for side in range(2):
+            ext[side] = 0.0
+            bit = 2 if side == 0 else 4
+            sg = -1.0 if side == 0 else 1.0
+            ex = q1[i, 0] if side == 0 else q2[i, 0]
+            ey = q1[i, 1] if side == 0 else q2[i, 1]
+            vx = sg * u[i, 0]
+            vy = sg * u[i, 1]
+            for k in range(nt):
+                t = 0.5 + k
+                x = int(np.rint(ex + t * vx))
+                y = int(np.rint(ey + t * vy))
+                own[k] = 0 <= x < w and 0 <= y < h and labels[y, x] == lab[i]
+            if not own[0] or (refined[i] & bit) != 0:
+                continue
+            # the first sample that is neither of the class nor a single missing one between two of it
+            stop = nt
+            for k in range(nt):
+                if not own[k] and not (k >= 1 and k + 1 < nt and own[k - 1] and own[k + 1]):
+                    stop = k
+                    break
+            if stop >= max(own_min * width[i], 3.0):
+                ext[side] = stop
+        e1 = ext[0] if ln[i] + ext[0] <= top[i] else 0.0
+        e2 = ext[1] if ln[i] + e1 + ext[1] <= top[i] else 0.0
+        out[i, 0] = e1
+        out[i, 1] = e2
+
+
+# --------------------------------------------------------------------------------------------------------
 # hidden ends (`detect.color._extend_hidden`)
 # --------------------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True, inline="always")
@@ -2068,8 +2155,8 @@ def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin
     occluder may start; width (M,) px; move0 (M,) bool: the ends that may move (not refined as free);
     labels (H, W) uint8; image (H, W, 3) uint8 (read with `dark` or `cont`); ts (T,): the sample
     distances; lin (17,): the positions (share of d) where the rod's colour is read; chain: runs across
-    touching objects and seams of up to `bridge` px (`_close_runs`); dark: seams brighter than `bright_min`
-    (the sum of B, G, R) are wall and end a run; cont: the rod's colour past the objects
+    touching objects and seams of up to `bridge` px (`_color_reference.close_runs`); dark: seams brighter
+    than `bright_min` (the sum of B, G, R) are wall and end a run; cont: the rod's colour past the objects
     (`detect.color._continuation`; its run at least max(3, cont_min · w) samples, residual ≤ resid_max).
 
     Fills runs (M,) (the occluder's run, px, 0 where the end does not move), fars (M,) (distance to the end
@@ -2111,7 +2198,7 @@ def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin
             first = 0
         started = occ[first] and first <= 1
         if chain:
-            # _close_runs(other, bridge)
+            # close_runs(other, bridge) of the reference
             last = -1
             for j in range(nt):
                 if other[j]:

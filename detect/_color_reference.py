@@ -828,6 +828,38 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
 
 
 # --------------------------------------------------------------------------------------------------------
+# own-class ends (`detect.color._own_run`)
+# --------------------------------------------------------------------------------------------------------
+def close_runs(mask: np.ndarray, gap: int) -> np.ndarray:
+    """`mask` (M, T) bool with every run of False of at most `gap` samples between two True set True."""
+    t = mask.shape[1]
+    idx = np.arange(t)
+    prev = np.maximum.accumulate(np.where(mask, idx, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(mask, idx, t)[:, ::-1], axis=1)[:, ::-1]
+    return mask | ((prev >= 0) & (nxt < t) & (nxt - prev - 1 <= gap))
+
+
+def own_runs(q1, q2, u, ln, refined, labels, lab, width, top, own_min) -> np.ndarray:
+    """`_color_kernels.own_runs` (the former numpy body of `detect.color._own_run`): extensions (M, 2)."""
+    ts = np.arange(0.5, 48.0, 1.0)
+    h, w = labels.shape
+    exts = []
+    for e, v, bit in ((q1, -u, 2), (q2, u, 4)):
+        x = np.rint(e[:, None, 0] + ts[None, :] * v[:, None, 0]).astype(np.int64)
+        y = np.rint(e[:, None, 1] + ts[None, :] * v[:, None, 1]).astype(np.int64)
+        inside = (x >= 0) & (y >= 0) & (x < w) & (y < h)
+        own = inside & (labels[np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)] == lab[:, None])
+        closed = close_runs(own, 1)
+        stop = np.where(closed.all(axis=1), len(ts), np.argmin(closed, axis=1)).astype(np.float64)
+        ext = np.where(own[:, 0] & ((refined & bit) == 0), stop, 0.0)
+        exts.append(np.where(ext >= np.maximum(own_min * width, 3.0), ext, 0.0))
+    e1, e2 = exts
+    e1 = np.where(ln + e1 <= top, e1, 0.0)
+    e2 = np.where(ln + e1 + e2 <= top, e2, 0.0)
+    return np.column_stack([e1, e2])
+
+
+# --------------------------------------------------------------------------------------------------------
 # hidden ends (`detect.color._extend_hidden`)
 # --------------------------------------------------------------------------------------------------------
 def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin, chain, dark, bright_min,
@@ -835,8 +867,6 @@ def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin
     """`_color_kernels.hidden_ends` (the former numpy code of `detect.color._extend_hidden`): returns runs,
     fars, conts (M,) each.
     """
-    from detect.color import _close_runs
-
     m = len(e)
     h, w = labels.shape
     pts = e[:, None, :] + ts[None, :, None] * v[:, None, :]
@@ -856,7 +886,7 @@ def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin
         # seam); a seam is darker than DARK times the wall (the dark outlines and shadows where real rods
         # meet), a stretch of bright wall is where a rod ends
         chain_px = (lv != 0) & (lv != lab[:, None])
-        closed = _close_runs(chain_px, bridge)
+        closed = close_runs(chain_px, bridge)
         wall_px = np.zeros_like(occ)
         if dark:
             # the brightness of the background pixels a run would go on across: the seams between the

@@ -322,8 +322,9 @@ class ColorDetector:
         # slivers of mixed pixels along other rods' edges (and along the box's edges) are long and thin:
         # not a width sample; no rod is narrower than MIN_WIDTH
         big = (n >= 40) & (wrms >= MIN_WIDTH)
-        typical = float(np.median(wrms[big])) if big.sum() >= 3 else 6.0
+        typical = _median(wrms[big]) if big.sum() >= 3 else 6.0
         clean = big & (length >= 3 * np.maximum(wrms, 1.0)) & (wrms >= 0.5 * typical) & (share >= 0.8)
+        ridge = {}  # class -> percentile of its ridge widths: classes with few clean rods
         for lbl in range(1, len(self.palette) + 1):
             if self.width is not None:
                 widths[lbl] = self.width
@@ -333,18 +334,22 @@ class ColorDetector:
                 sel = clean & (dom == lbl)
                 single = self.palette.colors[lbl - 1].rodtype is not None
                 if sel.sum() >= 2:
-                    widths[lbl] = float(np.percentile(wrms[sel], 40 if single else 75))
+                    widths[lbl] = _percentile(wrms[sel], 40 if single else 75)
                 elif labels is not None and np.any(dom == lbl):
                     # few clean rods of this colour (a sparse frame, or all of them crossing others): the
                     # ridge of the distance transform measures the width through crossings
-                    pct = 75.0 if not single else 40.0
-                    ridge = _ridge_width(labels == lbl, pct) if comps is None else \
-                        _ridge_width_components(labels, lbl, pct, comps)
-                    widths[lbl] = ridge or typical
+                    ridge[lbl] = 40.0 if single else 75.0
                 elif clean.sum() >= 2:
-                    widths[lbl] = float(np.percentile(wrms[clean], 40 if single else 75))
+                    widths[lbl] = _percentile(wrms[clean], 40 if single else 75)
                 else:
                     widths[lbl] = typical
+        if ridge:
+            if comps is None:
+                found = [_ridge_width(labels == lbl, pct) for lbl, pct in ridge.items()]
+            else:
+                found = _ridge_widths_components(labels, list(ridge), list(ridge.values()), comps)
+            for lbl, w in zip(ridge, found, strict=True):
+                widths[lbl] = w or typical
         return widths
 
     def _components(self, labels: np.ndarray) -> tuple:
@@ -422,7 +427,7 @@ class ColorDetector:
                 # longest projected length per apparent width of this frame (the median of sin θ is √3/2)
                 free = ((out[:, 7].astype(np.int64) & 6) == 6) & (a > 0)
                 ratio = np.linalg.norm(q2 - q1, axis=1)[free] / span[free]
-                k = float(np.clip(np.median(ratio) / MEDIAN_SIN, 0.7, 1.2)) if len(ratio) >= 8 else 1.0
+                k = float(np.clip(_median(ratio) / MEDIAN_SIN, 0.7, 1.2)) if len(ratio) >= 8 else 1.0
                 limit = np.where(a > 0, k * span, np.inf)
             if max_len is not None:
                 limit = np.minimum(limit, 1.12 * max_len)
@@ -494,21 +499,50 @@ def _ridge_width(mask: np.ndarray, pct: float) -> float | None:
     if len(ridge) < 10:
         return None
     # a pixel centre at depth d from the edge sits in a band of width 2 d (about one pixel less)
-    return float(np.percentile(2.0 * ridge, pct))
+    return _percentile(2.0 * ridge, pct)
 
 
-def _ridge_width_components(labels: np.ndarray, lbl: int, pct: float, comps: tuple) -> float | None:
-    """`_ridge_width` of ``labels == lbl`` from the boxes of the components that hold the class
-    (`_color_kernels.class_ridge`: much less area than the class's box in a frame of scattered rods); the
-    same figure (the percentile does not depend on the order of the values).
+def _ridge_widths_components(labels: np.ndarray, lbls: list[int], pcts: list[float],
+                             comps: tuple) -> list[float | None]:
+    """`_ridge_width` of ``labels == lbl`` for each class of `lbls` (at its percentile in `pcts`) from the
+    boxes of the components that hold the class (`_color_kernels.class_ridges`, one pass over the
+    components for all of them: much less area than the class's box in a frame of scattered rods); the
+    same figures (the percentile does not depend on the order of the values).
     """
     _, start, xs, ys, _ = comps
-    ridge, count = _k.class_ridge(labels, start, xs, ys, lbl, MIN_WIDTH / 2)
-    if count < 40 and np.count_nonzero(labels == lbl) < 40:
-        return None
-    if len(ridge) < 10:
-        return None
-    return float(np.percentile(2.0 * ridge, pct))
+    ridge, offsets, counts = _k.class_ridges(labels, start, xs, ys, np.asarray(lbls, np.int64), MIN_WIDTH / 2)
+    out: list[float | None] = []
+    for q, (lbl, pct) in enumerate(zip(lbls, pcts, strict=True)):
+        values = ridge[offsets[q]:offsets[q + 1]]
+        if counts[q] < 40 and np.count_nonzero(labels == lbl) < 40 or len(values) < 10:
+            out.append(None)
+        else:
+            out.append(_percentile(2.0 * values, pct))
+    return out
+
+
+def _percentile(values: np.ndarray, q: float) -> float:
+    """``float(np.percentile(values, q))`` (its default, linear method: the same figure to the bit, tested)
+    without numpy's general machinery, which costs 25 times as much on the few dozen values of a frame.
+    """
+    s = np.sort(values)
+    n = s.shape[0]
+    vi = (n - 1) * (q / 100.0)
+    if vi >= n - 1:
+        return float(s[-1])
+    i = math.floor(vi)
+    g = vi - i
+    d = s[i + 1] - s[i]  # in the values' dtype, as numpy's interpolation
+    return float(s[i + 1] - d * (1.0 - g)) if g >= 0.5 else float(s[i] + d * g)
+
+
+def _median(values: np.ndarray) -> float:
+    """``float(np.median(values))`` of a non-empty 1-D array (the same figure, tested), without numpy's
+    general machinery.
+    """
+    s = np.sort(values)
+    m = s.shape[0] // 2
+    return float(s[m]) if s.shape[0] % 2 else float((s[m - 1] + s[m]) / 2)
 
 
 def _mean_sin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -623,33 +657,15 @@ def _own_run(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: np.nda
     d = q2 - q1
     ln = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
     u = d / ln[:, None]
-    ts = np.arange(0.5, 48.0, 1.0)
-    h, w = labels.shape
     top = np.broadcast_to(np.asarray(top, dtype=np.float64), ln.shape)
-    top = np.where(np.isfinite(top), top, 0.0)
-    exts = []
-    for e, v, bit in ((q1, -u, 2), (q2, u, 4)):
-        x = np.rint(e[:, None, 0] + ts[None, :] * v[:, None, 0]).astype(np.int64)
-        y = np.rint(e[:, None, 1] + ts[None, :] * v[:, None, 1]).astype(np.int64)
-        inside = (x >= 0) & (y >= 0) & (x < w) & (y < h)
-        own = inside & (labels[np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)] == lab[:, None])
-        closed = _close_runs(own, 1)
-        stop = np.where(closed.all(axis=1), len(ts), np.argmin(closed, axis=1)).astype(np.float64)
-        ext = np.where(own[:, 0] & ((refined & bit) == 0), stop, 0.0)
-        exts.append(np.where(ext >= np.maximum(OWN_RUN * width, 3.0), ext, 0.0))
-    e1, e2 = exts
-    e1 = np.where(ln + e1 <= top, e1, 0.0)
-    e2 = np.where(ln + e1 + e2 <= top, e2, 0.0)
-    return q1 - e1[:, None] * u, q2 + e2[:, None] * u
-
-
-def _close_runs(mask: np.ndarray, gap: int) -> np.ndarray:
-    """`mask` (M, T) bool with every run of False of at most `gap` samples between two True set True."""
-    t = mask.shape[1]
-    idx = np.arange(t)
-    prev = np.maximum.accumulate(np.where(mask, idx, -1), axis=1)
-    nxt = np.minimum.accumulate(np.where(mask, idx, t)[:, ::-1], axis=1)[:, ::-1]
-    return mask | ((prev >= 0) & (nxt < t) & (nxt - prev - 1 <= gap))
+    top = np.ascontiguousarray(np.where(np.isfinite(top), top, 0.0))
+    ext = np.zeros((len(ln), 2))
+    # the axis samples read by one numba kernel (`_color_kernels.own_runs`; numpy reference:
+    # `_color_reference.own_runs`, the former body of this function)
+    _k.own_runs(np.ascontiguousarray(q1, dtype=np.float64), np.ascontiguousarray(q2, dtype=np.float64), u, ln,
+                np.ascontiguousarray(refined, dtype=np.int64), labels, np.ascontiguousarray(lab, dtype=np.int64),
+                np.ascontiguousarray(width, dtype=np.float64), top, OWN_RUN, ext)
+    return q1 - ext[:, 0:1] * u, q2 + ext[:, 1:2] * u
 
 
 def _length_prior(ln: np.ndarray, room: np.ndarray, lengths: np.ndarray) -> np.ndarray:

@@ -413,3 +413,20 @@ def test_rod_lying_across_another_ends_where_its_colour_stops(with_aspect):
     xs = sorted([float(t["x1"][k]), float(t["x2"][k])])
     assert abs(xs[0] - (21.5 if with_aspect else 20.5)) < 1.0
     assert abs(xs[1] - 107.5) < 1.0
+
+
+def test_percentile_and_median_are_numpys():
+    """The detector's `_percentile` and `_median` (the widths of a frame) give numpy's figures to the bit,
+    for float64 and float32 values (the ridge depths), ties and single values included."""
+    from detect.color import _median, _percentile
+
+    rng = np.random.default_rng(3)
+    for trial in range(3000):
+        n = int(rng.integers(1, 80))
+        v = rng.random(n) * 12.0
+        if trial % 3 == 0:
+            v = np.round(v, 1)  # ties
+        v = v.astype(np.float32 if trial % 2 else np.float64)
+        for q in (25, 40, 50, 75, 99):
+            assert _percentile(v, q) == float(np.percentile(v, q))
+        assert _median(v) == float(np.median(v))

@@ -6,7 +6,8 @@ import math
 import cv2
 import numpy as np
 
-from detect.color import EXTENT, PRIOR_TOL, ColorDetector, _close_runs, _length_prior
+from detect._color_reference import close_runs
+from detect.color import EXTENT, PRIOR_TOL, ColorDetector, _length_prior
 from tracker.config import default_palette
 
 WALL = (152, 150, 145)  # BGR
@@ -70,5 +71,5 @@ def test_close_runs_bridges_short_gaps_only():
                   [0, 0, 1, 0, 0, 0, 1, 0, 1, 0, 0, 0]], bool)
     want = np.array([[1, 1, 1, 1, 0, 0, 0, 0, 1, 1, 1, 1],
                      [0, 0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0]], bool)
-    np.testing.assert_array_equal(_close_runs(m, 3), want)
-    np.testing.assert_array_equal(_close_runs(m, 0), m)
+    np.testing.assert_array_equal(close_runs(m, 3), want)
+    np.testing.assert_array_equal(close_runs(m, 0), m)

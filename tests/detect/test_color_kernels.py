@@ -481,6 +481,12 @@ def test_class_ridge_from_component_boxes_is_the_whole_masks(seed):
         assert count == ref_count
         seen += len(got)
     assert seen > 50
+    # all three classes in one pass over the components: each class's values as one class's call gives them
+    values, offsets, counts = K.class_ridges(labels, start, xs, ys, np.array([3, 1, 2], np.int64), 1.5)
+    for q, lbl in enumerate((3, 1, 2)):
+        got, count = K.class_ridge(labels, start, xs, ys, lbl, 1.5)
+        np.testing.assert_array_equal(values[offsets[q]:offsets[q + 1]], got)
+        assert counts[q] == count
 
 
 def test_scan_matches_full_sweep_and_reference():
@@ -516,6 +522,15 @@ def test_scan_matches_full_sweep_and_reference():
         hist2 = np.zeros((3, nbins), np.int32)
         assert K._scan_coarse(dx, dy, slot, bands, angles, rmax, hist2, np.zeros(nbins + 1, np.int64)) == got
         assert not hist2.any()
+        # the fine pass's bounded scan of a range of angles 0.5° apart around the line's (no wrap; anchors
+        # every third angle, the last ones bounded by one anchor): what the scan of every angle picks
+        a0 = got[1] + rng.uniform(-0.05, 0.05)
+        for na in (6, 7, 13, 15):
+            fine = a0 + (np.arange(na) - na // 2) * (math.pi / 360)
+            want = K._scan(dx, dy, slot, bands, fine, rmax, hist2, np.zeros(nbins + 1, np.int64))
+            assert K._scan_bounded(dx, dy, slot, bands, fine, math.pi / 360, False, rmax, hist2,
+                                   np.zeros(nbins + 1, np.int64)) == want
+            assert not hist2.any()
         assert got[3] == ref[3] and got[1] == ref[1]
         assert got[0] == pytest.approx(ref[0]) and got[2] == pytest.approx(ref[2])
     # no points: the full sweep's answer (no class)
@@ -751,3 +766,33 @@ def test_order_by_is_a_stable_argsort():
         nbin = int(t[sel].max() - lo) + 2
         idx = np.nonzero(sel)[0]
         np.testing.assert_array_equal(K._order_by(t, sel, lo, nbin), idx[np.argsort(t[idx], kind="mergesort")])
+
+
+def test_own_runs_kernel_is_its_reference_on_rendered_frames(monkeypatch, mixture_frames):
+    """`own_runs` (the axis samples of `detect.color._own_run`) against the numpy code it replaced, on the
+    calls of two rendered mixture frames (with a bound on the length that stops some of the moves)."""
+    from detect.color import ColorDetector
+    from detect.stage import aspect_ratios
+    from tracker.config import mixture
+
+    calls = []
+    kernel = K.own_runs
+
+    def capture(*args):
+        kernel(*args)
+        calls.append(tuple(np.copy(a) if isinstance(a, np.ndarray) else a for a in args))
+
+    monkeypatch.setattr(K, "own_runs", capture)
+    exp = mixture()
+    det = ColorDetector(exp.palette, aspect=aspect_ratios(exp))
+    for im, _ in mixture_frames:
+        det(im)
+    assert len(calls) == len(mixture_frames)
+    moved = 0
+    for q1, q2, u, ln, refined, labels, lab, width, top, own_min, out in calls:
+        for cap in (top, np.minimum(top, ln + 6.0)):
+            got = np.zeros_like(out)
+            kernel(q1, q2, u, ln, refined, labels, lab, width, cap, own_min, got)
+            np.testing.assert_array_equal(got, R.own_runs(q1, q2, u, ln, refined, labels, lab, width, cap, own_min))
+        moved += int(np.count_nonzero(out))
+    assert moved >= 2  # ends moved on these two frames (the drawn cases: test_color_detect.py)
