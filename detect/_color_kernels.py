@@ -688,31 +688,24 @@ COARSE_POINTS = 300
 
 @njit(cache=True, nogil=True)
 def _scan_coarse(dx, dy, slot, bands, angles, rmax, hist, cum):
-    """`_scan_bounded` over equally spaced `angles` spanning 180° (the coarse pass): the angles wrap."""
-    return _scan_bounded(dx, dy, slot, bands, angles, math.pi / angles.shape[0], True, rmax, hist, cum)
-
-
-@njit(cache=True, nogil=True)
-def _scan_bounded(dx, dy, slot, bands, angles, step, wrap, rmax, hist, cum):
-    """`_scan` over `angles` `step` apart (spanning 180° when they `wrap`, the coarse pass; a range of them
-    otherwise, the fine pass), with the same result (the first maximum over angle, class slot, bin), that
-    skips the angles where no band can beat the best score.
+    """`_scan` over equally spaced `angles` spanning 180° (the coarse pass), with the same result (the first
+    maximum over angle, class slot, bin), that skips the angles where no band can beat the best score.
 
     The anchors (every `COARSE_ANCHOR`-th angle) are scanned first. A point at distance r <= rmax from the
     centre moves across the lines by at most 2 r sin(|a' - a| / 2) from angle a to a', so a band of nb bins
     at a' holds at most the points of some nb + ceil(4 rmax sin(|a' - a| / 2)) + 1 consecutive bins at a
     (and a band's score is at most its points): each other angle is bounded by its two nearest anchors (the
-    angles wrap at 180°, where the bins only mirror; without `wrap` the angles past the last anchor by that
-    one alone). They are then scanned in the order of their bound, highest first; one whose bound is below
-    the best score (or equal, after the best's angle) is not. When nothing scores above 0 the full sweep of
-    `_scan` runs.
+    angles wrap at 180°, where the bins only mirror). They are then scanned in the order of their bound,
+    highest first; one whose bound is below the best score (or equal, after the best's angle) is not.
+    When nothing scores above 0 the full sweep of `_scan` runs.
     """
     ncls = bands.shape[0]
     n = dx.shape[0]
     na = angles.shape[0]
     per = COARSE_ANCHOR
-    if n == 0 or ncls == 0 or na < 2 * per or (wrap and na % per != 0):
+    if n == 0 or ncls == 0 or na < 2 * per or na % per != 0:
         return _scan(dx, dy, slot, bands, angles, rmax, hist, cum)
+    step = math.pi / na
     nbins = hist.shape[1]
     off = 4 + int(math.ceil(bands.max()))
     flat = hist.reshape(-1)
@@ -722,7 +715,7 @@ def _scan_bounded(dx, dy, slot, bands, angles, step, wrap, rmax, hist, cum):
     for d in range(1, per):
         wext[d - 1] = int(math.ceil(4.0 * rmax * math.sin(0.5 * d * step) + 1e-6)) + 1
     wmax = np.empty((per - 1, ncls), np.int64)
-    nanch = (na + per - 1) // per
+    nanch = na // per
     amax = np.empty((nanch, per - 1, ncls), np.int64)
     # the best so far: score, offset, class slot and angle index (its angle is angles[best_i])
     best = -1e18
@@ -742,15 +735,12 @@ def _scan_bounded(dx, dy, slot, bands, angles, step, wrap, rmax, hist, cum):
         if d == 0:
             continue
         jl = ia // per
-        jr = (jl + 1) % nanch if wrap else jl + 1
+        jr = (jl + 1) % nanch
         u = 0
         for c in range(ncls):
             if bands[c] <= 0:
                 continue
-            if jr < nanch:
-                u = max(u, min(amax[jl, d - 1, c], amax[jr, per - d - 1, c]))
-            else:
-                u = max(u, amax[jl, d - 1, c])
+            u = max(u, min(amax[jl, d - 1, c], amax[jr, per - d - 1, c]))
         bound[ia] = u
     order = np.argsort(-bound, kind="mergesort")
     none_e = np.zeros(0, np.int64)
@@ -839,7 +829,7 @@ def _best_line(x, y, cls, sel, cidx, bands):
         dx[j] = x[near[j]] - x0
         dy[j] = y[near[j]] - y0
         sl[j] = cidx[cls[near[j]]]
-    s, a, r, c = _scan_bounded(dx, dy, sl, bands, fine, math.pi / 360, False, rmax, hist, cum)
+    s, a, r, c = _scan(dx, dy, sl, bands, fine, rmax, hist, cum)
     nx = -math.sin(a)
     ny = math.cos(a)
     return s, a, r + x0 * nx + y0 * ny, c

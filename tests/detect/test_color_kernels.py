@@ -522,15 +522,6 @@ def test_scan_matches_full_sweep_and_reference():
         hist2 = np.zeros((3, nbins), np.int32)
         assert K._scan_coarse(dx, dy, slot, bands, angles, rmax, hist2, np.zeros(nbins + 1, np.int64)) == got
         assert not hist2.any()
-        # the fine pass's bounded scan of a range of angles 0.5° apart around the line's (no wrap; anchors
-        # every third angle, the last ones bounded by one anchor): what the scan of every angle picks
-        a0 = got[1] + rng.uniform(-0.05, 0.05)
-        for na in (6, 7, 13, 15):
-            fine = a0 + (np.arange(na) - na // 2) * (math.pi / 360)
-            want = K._scan(dx, dy, slot, bands, fine, rmax, hist2, np.zeros(nbins + 1, np.int64))
-            assert K._scan_bounded(dx, dy, slot, bands, fine, math.pi / 360, False, rmax, hist2,
-                                   np.zeros(nbins + 1, np.int64)) == want
-            assert not hist2.any()
         assert got[3] == ref[3] and got[1] == ref[1]
         assert got[0] == pytest.approx(ref[0]) and got[2] == pytest.approx(ref[2])
     # no points: the full sweep's answer (no class)
