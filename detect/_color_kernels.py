@@ -1030,7 +1030,7 @@ def _order_by(t, sel, lo, nbin):
 
 @njit(cache=True, nogil=True)
 def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len, min_area, min_len, max_seg,
-                  max_extent, max_gap, out):
+                  max_extent, max_gap, out, axis=None):
     """Decompose one foreground component (pixels of any class) into straight rods of tracked classes.
 
     x, y : (n,) float64 pixel coordinates; cls : (n,) uint8 their classes; labels : (H, W) uint8 the
@@ -1042,7 +1042,8 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
     bridged (px).
     out : (max_seg, 9) float64, filled row by row with cx, cy, ux, uy, t0, t1, n_pixels, width_rms, class
     (t0, t1: extent along u from the centre, half a pixel added at each end; width_rms = sqrt(12 var_perp)
-    of the rod's pixels).
+    of the rod's pixels). axis : (7,) float64, optional: the component's principal axis as
+    `component_shapes_axes` gives it (computed here without it: the same figures).
 
     A component that is mostly (70 % or more) one class and lies in one band of that class's width is one rod
     (the other classes there are mixed pixels along its edges); so is one that fills a wider band without
@@ -1063,14 +1064,17 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
             ntracked += counts[c]
     if ntracked < min_area:
         return 0, 0
-    sel = np.ones(n, np.bool_)
-    cx, cy, ux, uy, vpar, vperp, cnt = _pca(x, y, sel)
-    tmin = 1e18
-    tmax = -1e18
-    for i in range(n):
-        t = (x[i] - cx) * ux + (y[i] - cy) * uy
-        tmin = min(tmin, t)
-        tmax = max(tmax, t)
+    if axis is None:
+        sel = np.ones(n, np.bool_)
+        cx, cy, ux, uy, vpar, vperp, cnt = _pca(x, y, sel)
+        tmin = 1e18
+        tmax = -1e18
+        for i in range(n):
+            t = (x[i] - cx) * ux + (y[i] - cy) * uy
+            tmin = min(tmin, t)
+            tmax = max(tmax, t)
+    else:
+        cx, cy, ux, uy, vperp, tmin, tmax = axis[0], axis[1], axis[2], axis[3], axis[4], axis[5], axis[6]
     length = tmax - tmin + 1.0
     if length > max_extent:
         return 0, 0
@@ -1244,9 +1248,10 @@ def fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len
 
 @njit(cache=True, nogil=True)
 def fit_components(start, xs, ys, labels, width_of_label, max_width_of_label, max_len, min_area, min_len, max_seg,
-                   max_extent, max_gap):
+                   max_extent, max_gap, axes=None):
     """`fit_component` over every component; returns (M, 11) rows cx, cy, ux, uy, t0, t1, n_pixels,
-    width_rms, class, component index, decomposed flag.
+    width_rms, class, component index, decomposed flag. axes : (K, 7), optional: the components' principal
+    axes from `component_shapes_axes` (not computed again).
     """
     k = start.shape[0] - 1
     rows = np.empty((k * 2 + 16, 11))
@@ -1260,8 +1265,12 @@ def fit_components(start, xs, ys, labels, width_of_label, max_width_of_label, ma
         cls = np.empty(e - s, np.uint8)
         for i in range(e - s):
             cls[i] = labels[ys[s + i], xs[s + i]]
-        nseg, split = fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len, min_area,
-                                    min_len, max_seg, max_extent, max_gap, buf)
+        if axes is None:
+            nseg, split = fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len, min_area,
+                                        min_len, max_seg, max_extent, max_gap, buf)
+        else:
+            nseg, split = fit_component(x, y, cls, labels, width_of_label, max_width_of_label, max_len, min_area,
+                                        min_len, max_seg, max_extent, max_gap, buf, axes[c])
         if m + nseg > rows.shape[0]:
             grown = np.empty((2 * rows.shape[0] + nseg, 11))
             grown[:m] = rows[:m]
@@ -1395,8 +1404,18 @@ def component_shapes(start, xs, ys, labels):
     """Per component: pixel count, length along the principal axis (px, pixel extent), rms width
     sqrt(12 var_perp) (px), dominant class and its share; returns a (K, 5) float64 array.
     """
+    return component_shapes_axes(start, xs, ys, labels)[0]
+
+
+@njit(cache=True, nogil=True)
+def component_shapes_axes(start, xs, ys, labels):
+    """`component_shapes` (K, 5), and each component's principal axis (K, 7): cx, cy, ux, uy, var_perp, and
+    the pixels' extent tmin, tmax along (ux, uy) from the centroid, as `fit_component` computes them (it
+    takes them from `fit_components`' `axes` instead of computing them again).
+    """
     k = start.shape[0] - 1
     out = np.empty((k, 5))
+    axes = np.empty((k, 7))
     counts = np.zeros(256, np.int64)
     for c in range(k):
         s = start[c]
@@ -1419,7 +1438,14 @@ def component_shapes(start, xs, ys, labels):
         out[c, 2] = math.sqrt(12.0 * vperp)
         out[c, 3] = dom
         out[c, 4] = counts[dom] / max(n, 1)
-    return out
+        axes[c, 0] = cx
+        axes[c, 1] = cy
+        axes[c, 2] = ux
+        axes[c, 3] = uy
+        axes[c, 4] = vperp
+        axes[c, 5] = tmin
+        axes[c, 6] = tmax
+    return out, axes
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -367,7 +367,7 @@ class ColorDetector:
         # components of the tracked classes (untracked ones, black rods, occlude: `_join` bridges them)
         comps = self._components(labels)
         _, start, xs, ys = comps[:4]
-        shapes = _k.component_shapes(start, xs, ys, labels)
+        shapes, axes = _k.component_shapes_axes(start, xs, ys, labels)
         widths = self._label_widths(shapes, labels, comps)
         fit_widths = np.where(self._tracked, widths, 0.0)
         # an occluder is at most the widest rod, crossed at a shallow angle
@@ -380,7 +380,7 @@ class ColorDetector:
             max_len = float(top.max()) if top.max() > 0 else None
         rows = _k.fit_components(start, xs, ys, labels, fit_widths, fit_widths * self._multi,
                                  float(max_len or 0.0), 8, 3.0,
-                                 MAX_SEGMENTS, EXTENT * max_len if max_len else 400.0, max_gap)
+                                 MAX_SEGMENTS, EXTENT * max_len if max_len else 400.0, max_gap, axes)
         _k.trim_junctions(rows, labels, fit_widths)
         lab = rows[:, 8].astype(np.int64)
         c = rows[:, 0:2]

@@ -167,6 +167,11 @@ def test_fit_components_finds_the_drawn_rods(name, expected):
     wmax[4] = 2.2 * 7.0
     _, start, xs, ys, _ = K.label_runs(labels, width > 0, 8)
     rows = K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0)
+    # with the components' principal axes from `component_shapes_axes` (the detector's way): the same rows
+    shapes, axes = K.component_shapes_axes(start, xs, ys, labels)
+    np.testing.assert_array_equal(shapes, K.component_shapes(start, xs, ys, labels))
+    np.testing.assert_array_equal(K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0,
+                                                   axes), rows)
     K.trim_junctions(rows, labels, width)
     rows = rows[rows[:, 6] >= 100]  # the rods, not stray pixels
     assert len(rows) == expected
