@@ -12,15 +12,16 @@ frames in memory, with the accuracy beside it (tracker.evaluate definitions: rec
 - the real frames of ../shared/realdata (when present): a palette learned from frames 500-502 and their
   hand-corrected rods, detection on frames 503-519.
 
-Each set is run `--passes` times over (its files written that many times under new frame numbers), so that
-the worker processes' start (forking, the first tasks) is spread over a run of some length as in a drop of
-900 frames; the accuracy columns count every pass (the same detections each time).
+Each set is run over as many times as make a drop's length, `--run-frames` (900: 8 rendered files 113
+times, 17 real ones 53 times; or `--passes` times), its files written that many times under new frame
+numbers, so that the worker processes' start (forking, the first tasks) is spread over a run as long as a
+drop's, as `rodtrack detect` meets it; the accuracy columns count every pass (the same detections each time).
 
 The reference row is a plain nearest-colour threshold detector (OpenCV connected components and
 minimum-area rectangles, `reference_detect`), measured in the same run on the same frames: on a shared
 machine compare ratios to it, not absolute rates.
 
-Usage:  python benchmarks/detect.py [--frames 8] [--passes 4] [--repeat 2] [--no-real]
+Usage:  python benchmarks/detect.py [--frames 8] [--run-frames 900 | --passes N] [--repeat 2] [--no-real]
 """
 
 from __future__ import annotations
@@ -131,7 +132,12 @@ def _rows(name, source, images, numbers, truth, palette, options, repeat, tracke
     return out
 
 
-def rendered(n_frames: int, passes: int, repeat: int, tmp: Path):
+def _n_passes(files: int, passes: int | None, run_frames: int) -> int:
+    """Passes over a set of `files` frames: `passes`, else enough for `run_frames` frames."""
+    return passes if passes is not None else max(1, -(-run_frames // files))
+
+
+def rendered(n_frames: int, passes: int | None, run_frames: int, repeat: int, tmp: Path):
     from dataclasses import replace
 
     from simulate.render import RenderOptions, _encode_jpeg, random_states, render_view
@@ -153,12 +159,13 @@ def rendered(n_frames: int, passes: int, repeat: int, tmp: Path):
         (folder / f"{k:06d}.jpg").write_bytes(data)
         images.append(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
         truths.append(tr)
+    passes = _n_passes(n_frames, passes, run_frames)
     numbers, truth = _passes(sorted(folder.iterdir()), Table.concat(truths), passes, tmp / "cam1")
     return _rows("rendered mixture", FrameSource(tmp / "cam1"), images * passes, numbers, truth, exp.palette,
                  {"aspect": aspect_ratios(exp)}, repeat, tracked=exp.palette.tracked)
 
 
-def real(passes: int, repeat: int, tmp: Path):
+def real(passes: int | None, run_frames: int, repeat: int, tmp: Path):
     from detect.palette_learn import learn_palette
     from tracker.config import MEASURED_RGB, Color, default_palette
 
@@ -184,6 +191,7 @@ def real(passes: int, repeat: int, tmp: Path):
     first = list(test.numbers)
     truth = rods(set(first))
     truth = Table({**truth.columns, "frame": np.searchsorted(first, truth["frame"]).astype(np.int32)})
+    passes = _n_passes(len(first), passes, run_frames)
     numbers, truth = _passes([test.file(n) for n in first], truth, passes, tmp / "gp3")
     images = [test.read(n) for n in first] * passes
     return _rows("real frames (gp3)", FrameSource(tmp / "gp3"), images, numbers, truth, palette, {}, repeat), \
@@ -193,17 +201,21 @@ def real(passes: int, repeat: int, tmp: Path):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=8, help="rendered frames")
-    ap.add_argument("--passes", type=int, default=4, help="runs over each set's frames in one timed run")
+    ap.add_argument("--run-frames", type=int, default=900,
+                    help="frames of one timed run (each set's files that many times over): a drop's length")
+    ap.add_argument("--passes", type=int, default=None, help="runs over each set's frames in one timed run "
+                    "(instead of --run-frames)")
     ap.add_argument("--repeat", type=int, default=2, help="runs per row (the best is kept)")
     ap.add_argument("--no-real", action="store_true", help="skip the real frames")
     args = ap.parse_args(argv)
+    runs = f"{args.passes} passes over each set" if args.passes is not None else f"runs of {args.run_frames} frames"
     print(f"# machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; {args.frames} rendered frames, "
-          f"{args.passes} passes over each set")
+          f"{runs}")
     with tempfile.TemporaryDirectory() as tmp:
-        rows = rendered(args.frames, args.passes, args.repeat, Path(tmp))
+        rows = rendered(args.frames, args.passes, args.run_frames, args.repeat, Path(tmp))
         t_learn = None
         if not args.no_real and (REAL / "rods_gp3.csv").is_file():
-            more, t_learn = real(args.passes, args.repeat, Path(tmp))
+            more, t_learn = real(args.passes, args.run_frames, args.repeat, Path(tmp))
             rows += more
     print("| frames | run | frames/s | × reference | recall | precision | median px | p95 px |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
