@@ -12,10 +12,11 @@ frames in memory, with the accuracy beside it (tracker.evaluate definitions: rec
 - the real frames of ../shared/realdata (when present): a palette learned from frames 500-502 and their
   hand-corrected rods, detection on frames 503-519.
 
-Each set is run over as many times as make a drop's length, `--run-frames` (900: 8 rendered files 113
-times, 17 real ones 53 times; or `--passes` times), its files written that many times under new frame
-numbers, so that the worker processes' start (forking, the first tasks) is spread over a run as long as a
-drop's, as `rodtrack detect` meets it; the accuracy columns count every pass (the same detections each time).
+Each set's files are run as many times over as it takes to make a drop's length, `--run-frames` (900: the
+8 rendered files 113 times, the 17 real ones 53 times; or `--passes` times), written that many times under
+new frame numbers, so that the worker processes' start (forking, the first tasks) is spread over a run as
+long as a drop's, as `rodtrack detect` meets it; the accuracy columns count every pass (the same detections
+each time). A whole run takes about 5 minutes (28 times the frames of the former default, `--passes 4`).
 
 The reference row is a plain nearest-colour threshold detector (OpenCV connected components and
 minimum-area rectangles, `reference_detect`), measured in the same run on the same frames: on a shared
@@ -201,10 +202,10 @@ def real(passes: int | None, run_frames: int, repeat: int, tmp: Path):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=8, help="rendered frames")
-    ap.add_argument("--run-frames", type=int, default=900,
-                    help="frames of one timed run (each set's files that many times over): a drop's length")
-    ap.add_argument("--passes", type=int, default=None, help="runs over each set's frames in one timed run "
-                    "(instead of --run-frames)")
+    runs = ap.add_mutually_exclusive_group()
+    runs.add_argument("--run-frames", type=int, default=900,
+                      help="frames of one timed run (each set's files that many times over): a drop's length")
+    runs.add_argument("--passes", type=int, default=None, help="runs over each set's frames in one timed run")
     ap.add_argument("--repeat", type=int, default=2, help="runs per row (the best is kept)")
     ap.add_argument("--no-real", action="store_true", help="skip the real frames")
     args = ap.parse_args(argv)

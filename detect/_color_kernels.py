@@ -1254,6 +1254,8 @@ def fit_components(start, xs, ys, labels, width_of_label, max_width_of_label, ma
     axes from `component_shapes_axes` (not computed again).
     """
     k = start.shape[0] - 1
+    if axes is not None and axes.shape[0] != k:
+        raise ValueError("fit_components: axes must hold one row per component")
     rows = np.empty((k * 2 + 16, 11))
     buf = np.empty((max_seg, 9))
     m = 0
@@ -2122,12 +2124,16 @@ def own_runs(q1, q2, u, ln, refined, labels, lab, width, top, own_min, out):
             ey = q1[i, 1] if side == 0 else q2[i, 1]
             vx = sg * u[i, 0]
             vy = sg * u[i, 1]
+            if (refined[i] & bit) != 0:
+                continue
             for k in range(nt):
                 t = 0.5 + k
                 x = int(np.rint(ex + t * vx))
                 y = int(np.rint(ey + t * vy))
                 own[k] = 0 <= x < w and 0 <= y < h and labels[y, x] == lab[i]
-            if not own[0] or (refined[i] & bit) != 0:
+                if k == 0 and not own[0]:
+                    break
+            if not own[0]:
                 continue
             # the first sample that is neither of the class nor a single missing one between two of it
             stop = nt

@@ -221,7 +221,14 @@ def trim_junctions(rows: np.ndarray, labels: np.ndarray, width_of_label: np.ndar
 
 def component_shapes(start: np.ndarray, xs: np.ndarray, ys: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """`_color_kernels.component_shapes`."""
+    return component_shapes_axes(start, xs, ys, labels)[0]
+
+
+def component_shapes_axes(start: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+                          labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_color_kernels.component_shapes_axes`: shapes (K, 5) and axes (K, 7)."""
     out = np.empty((len(start) - 1, 5))
+    axes = np.empty((len(start) - 1, 7))
     for c in range(len(start) - 1):
         x = xs[start[c]:start[c + 1]].astype(np.float64)
         y = ys[start[c]:start[c + 1]].astype(np.float64)
@@ -230,7 +237,8 @@ def component_shapes(start: np.ndarray, xs: np.ndarray, ys: np.ndarray, labels: 
         counts = np.bincount(labels[ys[start[c]:start[c + 1]], xs[start[c]:start[c + 1]]], minlength=256)
         dom = int(np.argmax(counts))
         out[c] = (n, t.max() - t.min() + 1.0, math.sqrt(12.0 * vperp), dom, counts[dom] / max(n, 1))
-    return out
+        axes[c] = (cx, cy, ux, uy, vperp, t.min(), t.max())
+    return out, axes
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -828,7 +836,7 @@ def join_pieces(p1, p2, lab, npix, wrms, labels, widths, max_len, cos_max, max_g
 
 
 # --------------------------------------------------------------------------------------------------------
-# own-class ends (`detect.color._own_run`)
+# own-class ends (`detect.color._own_run`); `close_runs` is also the hidden ends' (below)
 # --------------------------------------------------------------------------------------------------------
 def close_runs(mask: np.ndarray, gap: int) -> np.ndarray:
     """`mask` (M, T) bool with every run of False of at most `gap` samples between two True set True."""

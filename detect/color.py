@@ -510,11 +510,13 @@ def _ridge_widths_components(labels: np.ndarray, lbls: list[int], pcts: list[flo
     same figures (the percentile does not depend on the order of the values).
     """
     _, start, xs, ys, _ = comps
+    if len(set(lbls)) != len(lbls) or not all(0 <= lbl < 256 for lbl in lbls):
+        raise ValueError(f"ridge widths: the classes must be distinct labels 0-255, got {lbls!r}")
     ridge, offsets, counts = _k.class_ridges(labels, start, xs, ys, np.asarray(lbls, np.int64), MIN_WIDTH / 2)
     out: list[float | None] = []
     for q, (lbl, pct) in enumerate(zip(lbls, pcts, strict=True)):
         values = ridge[offsets[q]:offsets[q + 1]]
-        if counts[q] < 40 and np.count_nonzero(labels == lbl) < 40 or len(values) < 10:
+        if (counts[q] < 40 and np.count_nonzero(labels == lbl) < 40) or len(values) < 10:
             out.append(None)
         else:
             out.append(_percentile(2.0 * values, pct))
@@ -522,8 +524,10 @@ def _ridge_widths_components(labels: np.ndarray, lbls: list[int], pcts: list[flo
 
 
 def _percentile(values: np.ndarray, q: float) -> float:
-    """``float(np.percentile(values, q))`` (its default, linear method: the same figure to the bit, tested)
-    without numpy's general machinery, which costs 25 times as much on the few dozen values of a frame.
+    """The `q`-th percentile (a Python number) of finite `values` by linear interpolation, numpy's default
+    method: the figure of ``float(np.percentile(values, q))`` to the bit with numpy 2.4 (tested; older numpy
+    rounds float32 values' interpolation otherwise), without numpy's general machinery, which costs 25 times
+    as much on the few dozen values of a frame. The detector's widths no longer depend on numpy's version.
     """
     s = np.sort(values)
     n = s.shape[0]
@@ -537,8 +541,8 @@ def _percentile(values: np.ndarray, q: float) -> float:
 
 
 def _median(values: np.ndarray) -> float:
-    """``float(np.median(values))`` of a non-empty 1-D array (the same figure, tested), without numpy's
-    general machinery.
+    """``float(np.median(values))`` of a non-empty 1-D array of finite values (the same figure, tested),
+    without numpy's general machinery.
     """
     s = np.sort(values)
     m = s.shape[0] // 2

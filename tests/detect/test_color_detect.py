@@ -417,16 +417,18 @@ def test_rod_lying_across_another_ends_where_its_colour_stops(with_aspect):
 
 def test_percentile_and_median_are_numpys():
     """The detector's `_percentile` and `_median` (the widths of a frame) give numpy's figures to the bit,
-    for float64 and float32 values (the ridge depths), ties and single values included."""
+    for float64 and float32 values (the ridge depths; with numpy 2.4, whose float32 interpolation they
+    follow), ties and single values included."""
     from detect.color import _median, _percentile
 
     rng = np.random.default_rng(3)
+    float32_too = tuple(int(v) for v in np.__version__.split(".")[:2]) >= (2, 4)
     for trial in range(3000):
         n = int(rng.integers(1, 80))
         v = rng.random(n) * 12.0
         if trial % 3 == 0:
             v = np.round(v, 1)  # ties
-        v = v.astype(np.float32 if trial % 2 else np.float64)
+        v = v.astype(np.float32 if trial % 2 and float32_too else np.float64)
         for q in (25, 40, 50, 75, 99):
             assert _percentile(v, q) == float(np.percentile(v, q))
         assert _median(v) == float(np.median(v))

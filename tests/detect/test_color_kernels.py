@@ -169,7 +169,11 @@ def test_fit_components_finds_the_drawn_rods(name, expected):
     rows = K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0)
     # with the components' principal axes from `component_shapes_axes` (the detector's way): the same rows
     shapes, axes = K.component_shapes_axes(start, xs, ys, labels)
-    np.testing.assert_array_equal(shapes, K.component_shapes(start, xs, ys, labels))
+    ref_shapes, ref_axes = R.component_shapes_axes(start, xs, ys, labels)
+    np.testing.assert_allclose(shapes, ref_shapes, atol=1e-9)
+    np.testing.assert_allclose(axes, ref_axes, atol=1e-9)
+    with pytest.raises(ValueError, match="one row per component"):
+        K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0, axes[:-1])
     np.testing.assert_array_equal(K.fit_components(start, xs, ys, labels, width, wmax, 0.0, 8, 3.0, 12, 400.0, 40.0,
                                                    axes), rows)
     K.trim_junctions(rows, labels, width)
@@ -486,12 +490,16 @@ def test_class_ridge_from_component_boxes_is_the_whole_masks(seed):
         assert count == ref_count
         seen += len(got)
     assert seen > 50
-    # all three classes in one pass over the components: each class's values as one class's call gives them
-    values, offsets, counts = K.class_ridges(labels, start, xs, ys, np.array([3, 1, 2], np.int64), 1.5)
-    for q, lbl in enumerate((3, 1, 2)):
-        got, count = K.class_ridge(labels, start, xs, ys, lbl, 1.5)
-        np.testing.assert_array_equal(values[offsets[q]:offsets[q + 1]], got)
-        assert counts[q] == count
+    # the three classes and one that no component holds in one pass over the components: each class's
+    # values are the whole mask's ridge
+    values, offsets, counts = K.class_ridges(labels, start, xs, ys, np.array([3, 1, 7, 2], np.int64), 1.5)
+    for q, lbl in enumerate((3, 1, 7, 2)):
+        dt = np.empty(labels.shape, np.float32)
+        K.chamfer_distance((labels == lbl).astype(np.uint8), dt)
+        ref, ref_count = R.class_ridge(labels, ids, start, xs, ys, comp_id, lbl, 1.5, dt)
+        np.testing.assert_array_equal(np.sort(values[offsets[q]:offsets[q + 1]]), ref)
+        assert counts[q] == ref_count
+    assert offsets[3] == offsets[2]  # class 7: none
 
 
 def test_scan_matches_full_sweep_and_reference():
