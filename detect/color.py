@@ -525,9 +525,9 @@ def _ridge_widths_components(labels: np.ndarray, lbls: list[int], pcts: list[flo
 
 def _percentile(values: np.ndarray, q: float) -> float:
     """The `q`-th percentile (a Python number) of finite `values` by linear interpolation, numpy's default
-    method: the figure of ``float(np.percentile(values, q))`` to the bit with numpy 2.4 (tested; older numpy
-    rounds float32 values' interpolation otherwise), without numpy's general machinery, which costs 25 times
-    as much on the few dozen values of a frame. The detector's widths no longer depend on numpy's version.
+    method: the figure of ``float(np.percentile(values, q))`` to the bit with numpy 2.4 (tested; numpy 2.0-2.3
+    and 1.26 interpolate float32 values a little otherwise), without numpy's general machinery, which costs
+    25 times as much on the few dozen values of a frame; the same figure whatever numpy's version.
     """
     s = np.sort(values)
     n = s.shape[0]
@@ -536,8 +536,11 @@ def _percentile(values: np.ndarray, q: float) -> float:
         return float(s[-1])
     i = math.floor(vi)
     g = vi - i
-    d = s[i + 1] - s[i]  # in the values' dtype, as numpy's interpolation
-    return float(s[i + 1] - d * (1.0 - g)) if g >= 0.5 else float(s[i] + d * g)
+    # in the values' dtype throughout, as numpy 2.4 interpolates (its Python-float weight is cast to it)
+    a, b = s[i], s[i + 1]
+    d = b - a
+    cast = s.dtype.type
+    return float(b - d * cast(1.0 - g)) if g >= 0.5 else float(a + d * cast(g))
 
 
 def _median(values: np.ndarray) -> float:
