@@ -447,6 +447,13 @@ def _measured(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
             np.linalg.norm(p2 - p1, axis=1) > 0)
 
 
+def _mad(x: np.ndarray) -> np.ndarray | float:
+    """Robust standard deviation along the first axis: 1.4826 × the median absolute deviation (σ for
+    Gaussian values).
+    """
+    return 1.4826 * np.median(np.abs(x - np.median(x, axis=0)), axis=0)
+
+
 def _length_outliers(p1: np.ndarray, p2: np.ndarray, good: np.ndarray, tol: float) -> np.ndarray:
     """Rows whose rod length |p2 − p1| is off the track's median by more than `tol` of it and
     `_LENGTH_SPREADS` robust standard deviations of the lengths (`FitParams.length_tolerance`); none for
@@ -457,8 +464,7 @@ def _length_outliers(p1: np.ndarray, p2: np.ndarray, good: np.ndarray, tol: floa
         return off
     L = np.linalg.norm(p2[good] - p1[good], axis=1)
     med = float(np.median(L))
-    spread = 1.4826 * float(np.median(np.abs(L - med)))
-    off[good] = np.abs(L - med) > max(tol * med, _LENGTH_SPREADS * spread)
+    off[good] = np.abs(L - med) > max(tol * med, _LENGTH_SPREADS * float(_mad(L)))
     return off
 
 
@@ -855,13 +861,9 @@ def residual_noise_scale(results: Iterable[tuple[int, int, TrackFit]], scale=1.0
     a, b = np.concatenate(pairs, axis=1)
     if len(a) < 50:
         return out
-
-    def mad(x):
-        return 1.4826 * np.median(np.abs(x - np.median(x, axis=0)), axis=0)
-
-    sp, sm = mad(a + b), mad(a - b)
+    sp, sm = _mad(a + b), _mad(a - b)
     rho = np.clip((sp**2 - sm**2) / np.maximum(sp**2 + sm**2, 1e-300), -0.9, 0.95)
-    return mad(r) * np.sqrt((1 + rho) / (1 - rho))
+    return _mad(r) * np.sqrt((1 + rho) / (1 - rho))
 
 
 def _kink_statistic(g: np.ndarray, on: np.ndarray, w: int) -> np.ndarray:
@@ -946,7 +948,7 @@ def length_noise_scale(tracks: Iterable[tuple[int, int, np.ndarray, np.ndarray, 
             continue
         z = _kink_statistic(g, on, window)
         if len(z) >= 10:
-            ratios.append(1.4826 * np.median(np.abs(z - np.median(z))) / sigma)
+            ratios.append(_mad(z) / sigma)
     return float(np.median(ratios)) if len(ratios) >= _CORR_MIN_TRACKS else math.nan
 
 
