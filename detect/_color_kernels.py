@@ -417,13 +417,6 @@ def class_ridges(labels, start, xs, ys, lbls, floor):
 
 
 @njit(cache=True, nogil=True)
-def class_ridge(labels, start, xs, ys, lbl, floor):
-    """`class_ridges` of one class: (values (R,) float32, count of the class's pixels in the components)."""
-    out, _, counts = class_ridges(labels, start, xs, ys, np.array([lbl], np.int64), floor)
-    return out, counts[0]
-
-
-@njit(cache=True, nogil=True)
 def ridge_values_of(dt, ids, cid, floor):
     """`ridge_values` of the pixels whose `ids` (H, W) int32 is `cid` only (one component's ridge in a crop
     that may hold parts of others).
@@ -1402,18 +1395,11 @@ def trim_junctions(rows, labels, width_of_label):
 
 
 @njit(cache=True, nogil=True)
-def component_shapes(start, xs, ys, labels):
-    """Per component: pixel count, length along the principal axis (px, pixel extent), rms width
-    sqrt(12 var_perp) (px), dominant class and its share; returns a (K, 5) float64 array.
-    """
-    return component_shapes_axes(start, xs, ys, labels)[0]
-
-
-@njit(cache=True, nogil=True)
 def component_shapes_axes(start, xs, ys, labels):
-    """`component_shapes` (K, 5), and each component's principal axis (K, 7): cx, cy, ux, uy, var_perp, and
-    the pixels' extent tmin, tmax along (ux, uy) from the centroid, as `fit_component` computes them (it
-    takes them from `fit_components`' `axes` instead of computing them again).
+    """Per component its shape (K, 5): pixel count, length along the principal axis (px, pixel extent), rms
+    width sqrt(12 var_perp) (px), dominant class and its share; and its principal axis (K, 7): cx, cy, ux,
+    uy, var_perp, and the pixels' extent tmin, tmax along (ux, uy) from the centroid, as `fit_component`
+    computes them (it takes them from `fit_components`' `axes` instead of computing them again).
     """
     k = start.shape[0] - 1
     out = np.empty((k, 5))

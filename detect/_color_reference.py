@@ -128,9 +128,9 @@ def chamfer_distance(mask: np.ndarray) -> np.ndarray:
 
 def class_ridge(labels: np.ndarray, ids: np.ndarray, start, xs, ys, comp_id, lbl: int, floor: float,
                 dt: np.ndarray):
-    """`_color_kernels.class_ridge` from `dt`, the distance transform of the whole mask ``labels == lbl``
-    (the boxes' shortcut is what the kernel adds): the sorted ridge values of the listed components, and
-    their pixels of the class.
+    """`_color_kernels.class_ridges` for one class, from `dt`, the distance transform of the whole mask
+    ``labels == lbl`` (the boxes' shortcut is what the kernel adds): the sorted ridge values of the listed
+    components, and their pixels of the class.
     """
     top = ndimage.maximum_filter(dt, size=3, mode="constant", cval=-np.inf)
     ridge = (dt >= top) & (dt >= floor) & np.isin(ids, comp_id)
@@ -217,11 +217,6 @@ def trim_junctions(rows: np.ndarray, labels: np.ndarray, width_of_label: np.ndar
             rows[i, near[0]] = new[0]
             rows[j, near[1]] = new[1]
     return rows
-
-
-def component_shapes(start: np.ndarray, xs: np.ndarray, ys: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """`_color_kernels.component_shapes`."""
-    return component_shapes_axes(start, xs, ys, labels)[0]
 
 
 def component_shapes_axes(start: np.ndarray, xs: np.ndarray, ys: np.ndarray,

@@ -220,7 +220,7 @@ def test_fast_components_and_widths_are_the_former_ones(mixture_frames, detector
         old = R.label_components(labels, detector._tracked, 8)
         for g, o in zip(comps[:4], old, strict=True):
             np.testing.assert_array_equal(g, o)
-        shapes = K.component_shapes(*old[1:], labels)
+        shapes = K.component_shapes_axes(*old[1:], labels)[0]
         np.testing.assert_array_equal(detector._label_widths(shapes, labels, comps),
                                       detector._label_widths(shapes, labels))
         clean = (shapes[:, 0] >= 40) & (shapes[:, 1] >= 3 * np.maximum(shapes[:, 2], 1.0)) & (shapes[:, 4] >= 0.8)

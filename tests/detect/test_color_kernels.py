@@ -219,8 +219,10 @@ def test_component_shapes_matches_reference():
     active = np.zeros(256, bool)
     active[1:] = True
     _, start, xs, ys, _ = K.label_runs(labels, active, 8)
-    np.testing.assert_allclose(K.component_shapes(start, xs, ys, labels), R.component_shapes(start, xs, ys, labels),
-                               atol=1e-9)
+    shapes, axes = K.component_shapes_axes(start, xs, ys, labels)
+    ref_shapes, ref_axes = R.component_shapes_axes(start, xs, ys, labels)
+    np.testing.assert_allclose(shapes, ref_shapes, atol=1e-9)
+    np.testing.assert_allclose(axes, ref_axes, atol=1e-9)
 
 
 def _capsule_image(p1, p2, width, *, rod=(65, 48, 118), wall=(152, 150, 145), blur=1.0, shape=(80, 140)):
@@ -482,7 +484,7 @@ def test_class_ridge_from_component_boxes_is_the_whole_masks(seed):
     comp_label, start, xs, ys, comp_id, boxes = R.gather_components(ids, n, labels, 8)
     seen = 0
     for lbl in (1, 2, 3):
-        got, count = K.class_ridge(labels, start, xs, ys, lbl, 1.5)
+        got, _, (count,) = K.class_ridges(labels, start, xs, ys, np.array([lbl], np.int64), 1.5)
         dt = np.empty(labels.shape, np.float32)
         K.chamfer_distance((labels == lbl).astype(np.uint8), dt)
         ref, ref_count = R.class_ridge(labels, ids, start, xs, ys, comp_id, lbl, 1.5, dt)
