@@ -173,7 +173,9 @@ class ColorDetector:
     aspect : float or sequence of float, optional
         Aspect ratio ℓ/d of the rods (one value, or one per palette colour; 0 for none): free ends are
         then moved from the silhouette's end to the projected tip of the capsule (the ends of
-        ``/truth/detections``). Default: the silhouette's ends, as a person marks them.
+        ``/truth/detections``). Default: the silhouette's ends, as a person marks them. A palette's
+        learned end offset (``geometry.bias_px``) applies only to ends of the kind it was learned on
+        (``tips``: learned with `aspect`, `learn_palette`'s own option).
     hidden : float
         An end that stops at an occluder moves this share (0–1) of the occluder's run along the axis
         into it (0.5: the middle; 0: ends stay where the rod disappears).
@@ -253,6 +255,12 @@ class ColorDetector:
         self._end_bias = float(bias.get("end", 0.0))
         if self._shift.shape != (2,) or not np.all(np.isfinite(self._shift)) or not math.isfinite(self._end_bias):
             raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy] and end (px)")
+        if not isinstance(bias.get("tips", False), bool):
+            raise ConfigError("palette: geometry.bias_px.tips must be true or false")
+        if bias.get("tips", False) != (self.aspect is not None):
+            # the end offset was measured on ends of the other kind (silhouette ends against tips, or the
+            # reverse): it holds the tips' own correction, which `aspect` applies or leaves out here
+            self._end_bias = 0.0
 
     # ---- parameters ------------------------------------------------------------------------------------
     def params(self) -> dict[str, Any]:

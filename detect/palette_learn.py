@@ -15,7 +15,8 @@ Fields written (docs/detection.md):
 - palette ``extra["background"]``: ``lab_gmm``, ``wall_rgb`` (the wall colour at the learned exposure),
   ``priors`` (per colour and background, the share of the frame), ``max_mahalanobis`` (the outlier
   distance of the classifier that detects best on the learning frames, of `MAHALANOBIS`);
-- palette ``extra["geometry"]``: ``max_length_px``, ``roi`` (polygon, px), ``bias_px`` {shift [dx, dy], end};
+- palette ``extra["geometry"]``: ``max_length_px``, ``roi`` (polygon, px), ``bias_px`` {shift [dx, dy], end,
+  tips (learned on the capsules' tips, `aspect`, or on the silhouette's ends)};
 - palette ``extra["learned"]``: frames, number of rods, and the detection metrics on the learning frames.
 """
 
@@ -271,7 +272,7 @@ def pick_distance(distances: Sequence[float], f1: Sequence[float], rods: int) ->
 
 def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palette: Palette,
                   components: int = 2, background_components: int = 10, roi_margin: float = 40.0,
-                  seed: int = 0) -> Palette:
+                  seed: int = 0, aspect: float | Sequence[float] | None = None) -> Palette:
     """Fit the colour models (and the detection geometry) of `palette` from frames with known rods.
 
     Parameters
@@ -289,6 +290,13 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     roi_margin : float
         The learned region is the convex hull of the known rods grown by this many px; 0 or less: none.
     seed : int
+    aspect : float or sequence of float, optional
+        The rods' aspect ratios, as `detect.color.ColorDetector` takes them, when the palette is for
+        detection of the capsules' tips (``rodtrack detect --tips``; the rods are then tips too, as in
+        ``/truth/detections``): the detection passes that choose the outlier distance and measure the
+        geometry run with them, and the end offset is marked ``tips`` (the detector applies it only to ends
+        of the kind it was learned on: without it, the offset of silhouette ends from tips is about
+        −0.8 px on the mixture's frames, which `aspect` then corrected a second time).
 
     Returns
     -------
@@ -372,7 +380,7 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     # distance that detects best on the learning frames is chosen from a few
     scores = []
     for mm in MAHALANOBIS:
-        det = ColorDetector(draft, roi=[], max_mahalanobis=mm)
+        det = ColorDetector(draft, roi=[], max_mahalanobis=mm, aspect=aspect)
         hits = found_n = 0
         need = 0
         for img, t in zip(frames, rods, strict=True):
@@ -385,7 +393,7 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     draft = Palette(tuple(colors), extra=pal_extra)
     # one detection pass on the learning frames: widths, lengths, region, offsets
     # width_px is the expected band width of the fit: measured on the band widths, not the reported ones
-    det = ColorDetector(draft, roi=[], width_profiles=False)
+    det = ColorDetector(draft, roi=[], width_profiles=False, aspect=aspect)
     widths: list[list[float]] = [[] for _ in range(n)]
     normals, offsets, ends = [], [], []
     lengths = []
@@ -437,7 +445,7 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
         if np.linalg.cond(a) < 1e3:
             shift = np.linalg.solve(a, nn.T @ np.array(offsets))
             geometry["bias_px"] = {"shift": [round(float(v), 3) for v in shift],
-                                   "end": round(float(np.median(ends)), 3)}
+                                   "end": round(float(np.median(ends)), 3), "tips": aspect is not None}
     if hull is not None:
         geometry["roi"] = np.round(hull, 1).tolist()
     pal_extra["geometry"] = geometry

@@ -104,6 +104,17 @@ def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_p
     learned = load_palette(out)
     assert learned.names == exp.palette.names
     assert learned.extra["learned"]["frame_numbers"] == [0]
+    assert learned.extra["geometry"]["bias_px"]["tips"] is False
+    # for `rodtrack detect --tips`: the mixture preset's aspect ratios (the CSV's ends are the rendered tips)
+    tips = tmp_path / "tips.json"
+    assert main(["palette", "learn", str(frame_dir), "--csv", str(path), "--palette", str(pal_json),
+                 "--frames-range", "0:1", "--tips", "--out", str(tips), "--quiet"]) == 0
+    bias = load_palette(tips).extra["geometry"]["bias_px"]
+    # measured on this frame: end offsets -0.27 px (silhouette ends) and +0.32 px (tips)
+    assert bias["tips"] is True and abs(bias["end"]) < 0.6
+    assert main(["palette", "learn", str(frame_dir), "--csv", str(path), "--experiment", str(pal_json),
+                 "--out", str(tmp_path / "e.json"), "--quiet"]) == 2
+    assert not (tmp_path / "e.json").exists()
     # an unknown colour in the CSV without --palette
     bad = tmp_path / "bad.csv"
     bad.write_text("frame,color,x1,y1,x2,y2\n0,teal,1,2,3,4\n")

@@ -8,7 +8,7 @@ from detect._colormodel import ColorModel, Gaussians
 from detect.color import ColorDetector
 from detect.palette_learn import MAHALANOBIS, fit_gmm, learn_palette, pick_distance
 from detect.stage import aspect_ratios
-from tracker.config import Palette, load_palette, mixture
+from tracker.config import ConfigError, Palette, load_palette, mixture
 from tracker.evaluate import detection_metrics
 from tracker.store import Table
 
@@ -17,23 +17,64 @@ from tracker.store import Table
 def learned():
     exp = mixture()
     frames = render_mixture((200, 201, 202))
-    return learn_palette([im for im, _ in frames], [t for _, t in frames], palette=exp.palette)
+    # the rendered rods' ends are the capsules' tips: learned for detection with `aspect`, as it is used below
+    return learn_palette([im for im, _ in frames], [t for _, t in frames], palette=exp.palette,
+                         aspect=aspect_ratios(exp))
 
 
-def test_learned_palette_detects_about_as_well_as_the_hand_palette(learned, mixture_frames):
+@pytest.fixture(scope="module")
+def six_frames():
+    """Six held-out frames (seeds 100-105): a colour has 10-12 rods a frame, so two frames read each
+    palette's recall to about ±0.04 (the learned palette was 0.06 below the hand one on 100-101, level
+    with or above it on 102-105)."""
+    return render_mixture(tuple(range(100, 106)))
+
+
+def test_learned_palette_detects_as_well_as_the_hand_palette(learned, six_frames):
     exp = mixture()
-    truth = stack([t for _, t in mixture_frames])
+    truth = stack([t for _, t in six_frames])
     res = {}
     for name, pal in (("hand", exp.palette), ("learned", learned)):
         det = ColorDetector(pal, aspect=aspect_ratios(exp))
-        res[name] = detection_metrics(truth, stack([det(im) for im, _ in mixture_frames]),
+        res[name] = detection_metrics(truth, stack([det(im) for im, _ in six_frames]),
                                       tracked=exp.palette.tracked)
-    # measured: hand 0.84 / 0.82 / 1.34 px, learned 0.77 / 0.76 / 1.21 px (recall / precision / median): the
-    # learned palette falls 6-7 points short of the hand one here (docs/detection.md)
-    assert res["learned"].recall >= res["hand"].recall - 0.10
-    assert res["learned"].precision >= res["hand"].precision - 0.10
-    assert res["learned"].err_median <= res["hand"].err_median + 0.3
-    assert res["learned"].recall >= 0.72
+    # measured: hand 0.851 / 0.822 / 1.07 px, learned 0.840 / 0.823 / 0.92 px (recall / precision / median);
+    # learned without `aspect` its end offset, -0.81 px, was the tips' correction, applied a second time:
+    # 0.827 / 0.817 / 1.22 px (docs/detection.md)
+    assert res["learned"].recall >= res["hand"].recall - 0.03
+    assert res["learned"].precision >= res["hand"].precision - 0.03
+    assert res["learned"].err_median <= res["hand"].err_median
+    assert res["learned"].recall >= 0.81
+
+
+def test_the_end_offset_applies_to_the_ends_it_was_learned_on(learned, mixture_frames):
+    """`bias_px.end` moves both ends along the rod only when the detector reports ends of the kind it was
+    learned on (tips with `aspect`, silhouette ends without)."""
+    exp = mixture()
+    bias = learned.extra["geometry"]["bias_px"]
+    # learned with `aspect`: the tips found are where the rendered tips are, to a fraction of a pixel
+    assert bias["tips"] is True and abs(bias["end"]) < 0.4
+
+    def with_bias(end, tips):
+        extra = dict(learned.extra)
+        extra["geometry"] = {**extra["geometry"], "bias_px": {**bias, "end": end, "tips": tips}}
+        return Palette(learned.colors, extra=extra)
+
+    image = mixture_frames[0][0]
+    aspect = aspect_ratios(exp)
+    base = ColorDetector(with_bias(0.0, True), aspect=aspect)(image)
+    # an offset learned on silhouette ends (about -0.8 px there) is not applied to tips, nor the reverse
+    same = ColorDetector(with_bias(-0.8, False), aspect=aspect)(image)
+    for col in base.columns:
+        np.testing.assert_array_equal(same[col], base[col])
+    plain = ColorDetector(with_bias(0.0, False))(image)
+    np.testing.assert_array_equal(ColorDetector(with_bias(0.5, True))(image)["x1"], plain["x1"])
+    # of the right kind it lengthens each rod by twice the offset
+    longer = ColorDetector(with_bias(0.5, True), aspect=aspect)(image)
+    ln = lambda t: np.hypot(t["x2"] - t["x1"], t["y2"] - t["y1"])  # noqa: E731
+    np.testing.assert_allclose(ln(longer), ln(base) + 1.0, atol=1e-3)
+    with pytest.raises(ConfigError, match="tips"):
+        ColorDetector(with_bias(0.0, "yes"))
 
 
 def test_learned_fields(learned, tmp_path):

@@ -38,6 +38,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     learn.add_argument("--frames-range", dest="frame_range", default=None, metavar="A:B",
                        help="frames to learn from (default: every frame with known rods)")
     learn.add_argument("--seed", type=int, default=0, help="seed of the sample subsets and the EM start")
+    learn.add_argument("--tips", action="store_true",
+                       help="learn for `rodtrack detect --tips` (the capsules' projected tips, as the simulation's "
+                            "truth gives them); the rods' aspect ratios come from the simulation, or from "
+                            "--experiment")
+    learn.add_argument("--experiment", default=None,
+                       help="experiment JSON whose rod types give --tips its aspect ratios (with --csv; default: "
+                            "the mixture preset)")
     # also after the action (`rodtrack palette learn … --quiet`); SUPPRESS keeps `rodtrack palette --quiet learn`
     learn.add_argument("--quiet", "-q", action="store_true", default=argparse.SUPPRESS,
                        help="no summary line")
@@ -100,6 +107,19 @@ def _read_csv_rods(path: Path, cam: str | None):
     return _flat_csv(path)
 
 
+def _aspects(palette, exp) -> list[float]:
+    """Per colour of `palette` the aspect ratio of its rods in experiment `exp` (matched by name)."""
+    from detect.stage import aspect_ratios
+    from tracker.config import ConfigError
+
+    ratios = dict(zip(exp.palette.names, aspect_ratios(exp), strict=True))
+    missing = [n for n in palette.names if n not in ratios]
+    if missing:
+        raise ConfigError(f"--tips: colour(s) {', '.join(missing)} not in the experiment (its colours: "
+                          f"{', '.join(exp.palette.names)})")
+    return [ratios[n] for n in palette.names]
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``rodtrack palette``."""
     import numpy as np
@@ -107,9 +127,12 @@ def run(args: argparse.Namespace) -> int:
     from detect.frames import FrameSource
     from detect.palette_learn import learn_palette
     from tracker import store
-    from tracker.config import MEASURED_RGB, Color, ConfigError, Palette, default_palette, load_palette
+    from tracker.config import (MEASURED_RGB, Color, ConfigError, Palette, default_palette, load_experiment,
+                                load_palette, mixture)
     from tracker.store import Table
 
+    if args.experiment and not (args.tips and args.csv):
+        raise ValueError("--experiment: only with --tips and --csv (with --truth the simulation's experiment is used)")
     src = FrameSource(args.frames, frame_range=frame_range(args.frame_range))
     if src.kind != "images":
         raise ValueError(f"{args.frames}: palette learn needs a folder of numbered images")
@@ -148,12 +171,17 @@ def run(args: argparse.Namespace) -> int:
             xy = np.array([r[1:] for r in rows], dtype=np.float64).reshape(-1, 4)
             rods[n] = Table({"color": np.asarray(idx, np.int16), "x1": xy[:, 0], "y1": xy[:, 1],
                              "x2": xy[:, 2], "y2": xy[:, 3]})
+    aspect = None
+    if args.tips:
+        if not args.truth:
+            exp = load_experiment(existing_file(args.experiment, "experiment")) if args.experiment else mixture()
+        aspect = _aspects(palette, exp)
     numbers = [n for n in (src.numbers or []) if n in rods]
     if not numbers:
         raise ValueError(f"{args.frames}: none of its frames has known rods (frames with rods: "
                          f"{min(rods) if rods else '-'}…{max(rods) if rods else '-'})")
     images = [src.read(n) for n in numbers]
-    learned = learn_palette(images, [rods[n] for n in numbers], palette=palette, seed=args.seed)
+    learned = learn_palette(images, [rods[n] for n in numbers], palette=palette, seed=args.seed, aspect=aspect)
     learned.extra["learned"]["frame_numbers"] = numbers
     learned.save(args.out)
     if not args.quiet:
