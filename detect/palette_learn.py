@@ -224,22 +224,45 @@ def _match(t1, t2, d1, d2, gate):
     return i[ok], j[ok]
 
 
-def _score(found: Table, t: Table, tracked: Sequence[int]) -> tuple[int, int, int]:
-    """Hits, detections (of tracked colours) and required rods (visible >= 0.5) of one frame."""
-    c = np.asarray(t["color"]).astype(np.int64)
-    vis = np.asarray(t["visible"], dtype=np.float64) if "visible" in t else np.ones(len(c))
-    tp1 = np.column_stack([t["x1"], t["y1"]]).astype(np.float64)
-    tp2 = np.column_stack([t["x2"], t["y2"]]).astype(np.float64)
-    hits = n_det = 0
-    for k in tracked:
-        tr = np.nonzero((c == k) & (vis >= 0.5))[0]
-        dr = np.nonzero(found["color"] == k)[0]
-        n_det += len(dr)
-        d1 = np.column_stack([found["x1"][dr], found["y1"][dr]]).astype(np.float64)
-        d2 = np.column_stack([found["x2"][dr], found["y2"][dr]]).astype(np.float64)
-        hits += len(_match(tp1[tr], tp2[tr], d1, d2, 5.0)[0])
-    need = int(np.sum(np.isin(c, list(tracked)) & (vis >= 0.5)))
-    return hits, n_det, need
+def _measure(det, frames: Sequence[np.ndarray], rods: Sequence[Table], tracked: Sequence[int]):
+    """Detect the learning frames and match the rods (visible >= 0.5) of each tracked colour: per colour the
+    matched detections' widths; per match the rod's unit normal and the offset of its centre along it (rod
+    minus detection); per matched end its offset along the rod (> 0: the detected end short of the rod's);
+    and (hits, rods, detections).
+    """
+    widths: list[list[float]] = [[] for _ in range(len(det.palette))]
+    normals, offsets, ends = [], [], []
+    n_truth = n_hit = n_det = 0
+    for img, t in zip(frames, rods, strict=True):
+        found = det(img)
+        c = np.asarray(t["color"]).astype(np.int64)
+        tp1 = np.column_stack([t["x1"], t["y1"]]).astype(np.float64)
+        tp2 = np.column_stack([t["x2"], t["y2"]]).astype(np.float64)
+        vis = np.asarray(t["visible"], dtype=np.float64) if "visible" in t else np.ones(len(c))
+        n_truth += int(np.sum(np.isin(c, list(tracked)) & (vis >= 0.5)))
+        n_det += int(np.sum(np.isin(np.asarray(found["color"]), list(tracked))))
+        for k in tracked:
+            tr = np.nonzero((c == k) & (vis >= 0.5))[0]
+            dr = np.nonzero(found["color"] == k)[0]
+            d1 = np.column_stack([found["x1"][dr], found["y1"][dr]]).astype(np.float64)
+            d2 = np.column_stack([found["x2"][dr], found["y2"][dr]]).astype(np.float64)
+            ia, ib = _match(tp1[tr], tp2[tr], d1, d2, 5.0)
+            n_hit += len(ia)
+            for a, b in zip(ia, ib, strict=True):
+                t1, t2, b1, b2 = tp1[tr[a]], tp2[tr[a]], d1[b], d2[b]
+                same = np.linalg.norm(t1 - b1) + np.linalg.norm(t2 - b2)
+                if same > np.linalg.norm(t1 - b2) + np.linalg.norm(t2 - b1):
+                    b1, b2 = b2, b1
+                ln = np.linalg.norm(t2 - t1)
+                if ln < 1e-6:
+                    continue
+                u = (t2 - t1) / ln
+                nv = np.array([-u[1], u[0]])
+                widths[k].append(float(found["width"][dr[b]]))
+                normals.append(nv)
+                offsets.append(((t1 + t2) / 2 - (b1 + b2) / 2) @ nv)
+                ends += [float(-(t1 - b1) @ u), float((t2 - b2) @ u)]
+    return widths, normals, offsets, ends, (n_hit, n_truth, n_det)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -380,55 +403,15 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     # distance that detects best on the learning frames is chosen from a few
     scores = []
     for mm in MAHALANOBIS:
-        det = ColorDetector(draft, roi=[], max_mahalanobis=mm, aspect=aspect)
-        hits = found_n = 0
-        need = 0
-        for img, t in zip(frames, rods, strict=True):
-            h, nd, nt = _score(det(img), t, palette.tracked)
-            hits += h
-            found_n += nd
-            need += nt
+        hits, need, found_n = _measure(ColorDetector(draft, roi=[], max_mahalanobis=mm, aspect=aspect), frames, rods,
+                                       palette.tracked)[4]
         scores.append((2 * hits / max(found_n + need, 1), need))
     pal_extra["background"]["max_mahalanobis"] = pick_distance(MAHALANOBIS, [f for f, _ in scores], scores[0][1])
     draft = Palette(tuple(colors), extra=pal_extra)
-    # one detection pass on the learning frames: widths, lengths, region, offsets
-    # width_px is the expected band width of the fit: measured on the band widths, not the reported ones
-    det = ColorDetector(draft, roi=[], width_profiles=False, aspect=aspect)
-    widths: list[list[float]] = [[] for _ in range(n)]
-    normals, offsets, ends = [], [], []
-    lengths = []
-    n_truth = n_hit = n_det = 0
-    for img, t in zip(frames, rods, strict=True):
-        found = det(img)
-        c = np.asarray(t["color"]).astype(np.int64)
-        tp1 = np.column_stack([t["x1"], t["y1"]]).astype(np.float64)
-        tp2 = np.column_stack([t["x2"], t["y2"]]).astype(np.float64)
-        vis = np.asarray(t["visible"], dtype=np.float64) if "visible" in t else np.ones(len(c))
-        lengths.append(np.linalg.norm(tp2 - tp1, axis=1)[vis >= 0.8])
-        n_truth += int(np.sum(vis >= 0.5))
-        n_det += len(found)
-        for k in palette.tracked:
-            tr = np.nonzero((c == k) & (vis >= 0.5))[0]
-            dr = np.nonzero(found["color"] == k)[0]
-            d1 = np.column_stack([found["x1"][dr], found["y1"][dr]]).astype(np.float64)
-            d2 = np.column_stack([found["x2"][dr], found["y2"][dr]]).astype(np.float64)
-            ia, ib = _match(tp1[tr], tp2[tr], d1, d2, 5.0)
-            n_hit += len(ia)
-            for a, b in zip(ia, ib, strict=True):
-                t1, t2, b1, b2 = tp1[tr[a]], tp2[tr[a]], d1[b], d2[b]
-                same = np.linalg.norm(t1 - b1) + np.linalg.norm(t2 - b2)
-                if same > np.linalg.norm(t1 - b2) + np.linalg.norm(t2 - b1):
-                    b1, b2 = b2, b1
-                ln = np.linalg.norm(t2 - t1)
-                if ln < 1e-6:
-                    continue
-                u = (t2 - t1) / ln
-                nv = np.array([-u[1], u[0]])
-                widths[k].append(float(found["width"][dr[b]]))
-                mid = (t1 + t2) / 2 - (b1 + b2) / 2
-                normals.append(nv)
-                offsets.append(mid @ nv)
-                ends += [float(-(t1 - b1) @ u), float((t2 - b2) @ u)]
+    # a detection pass on the learning frames measures the widths (width_px is the expected band width of
+    # the fit: measured on the band widths, not the reported ones) and the recall
+    widths, _, _, _, _ = _measure(
+        ColorDetector(draft, roi=[], width_profiles=False, aspect=aspect), frames, rods, palette.tracked)
     out_colors = []
     for k, col in enumerate(colors):
         extra = dict(col.extra)
@@ -436,9 +419,20 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
             extra["width_px"] = round(float(np.median(widths[k])), 3)
         out_colors.append(Color(col.name, col.rgb, col.tracked, col.rodtype, extra))
     geometry: dict[str, Any] = {}
+    lengths = []
+    for t in rods:
+        vis = np.asarray(t["visible"], dtype=np.float64) if "visible" in t else np.ones(len(t["x1"]))
+        ln = np.hypot(np.asarray(t["x2"], np.float64) - t["x1"], np.asarray(t["y2"], np.float64) - t["y1"])
+        lengths.append(ln[vis >= 0.8])
     all_len = np.concatenate(lengths) if lengths else np.zeros(0)
     if len(all_len) >= 5:
         geometry["max_length_px"] = round(float(np.percentile(all_len, 99)), 2)
+    # the offsets (and the recall on the learning frames) from a second pass with the learned widths and
+    # longest rod: the ends of the detector that will use the palette (the widths move them)
+    pal_extra["geometry"] = dict(geometry)
+    _, normals, offsets, ends, (n_hit, n_truth, n_det) = _measure(
+        ColorDetector(Palette(tuple(out_colors), extra=pal_extra), roi=[], aspect=aspect), frames, rods,
+        palette.tracked)
     if len(normals) >= 20:
         nn = np.array(normals)
         a = nn.T @ nn

@@ -93,6 +93,8 @@ def test_learned_fields(learned, tmp_path):
     # 10 mm rods at 9.4 px/mm: no rod is much longer than 100 px
     assert 85 < learned.extra["geometry"]["max_length_px"] < 120
     assert learned.extra["learned"]["frames"] == 3
+    # of the tracked rods (it counted the black ones too: 0.21)
+    assert 0.75 < learned.extra["learned"]["recall_on_learning_frames"] < 0.95
     # the JSON round trip keeps the classifier
     learned.save(tmp_path / "p.json")
     back = load_palette(tmp_path / "p.json")
