@@ -227,14 +227,15 @@ def _match(t1, t2, d1, d2, gate):
 def _measure(det, frames: Sequence[np.ndarray], rods: Sequence[Table], tracked: Sequence[int]):
     """Detect the learning frames and match the rods (visible >= 0.5) of each tracked colour: per colour the
     matched detections' widths; per match the rod's unit normal and the offset of its centre along it (rod
-    minus detection); per matched end its offset along the rod (> 0: the detected end short of the rod's);
-    and (hits, rods, detections).
+    minus detection); per frame, per matched end its offset along the rod (> 0: the detected end short of
+    the rod's); and (hits, rods, detections).
     """
     widths: list[list[float]] = [[] for _ in range(len(det.palette))]
     normals, offsets, ends = [], [], []
     n_truth = n_hit = n_det = 0
     for img, t in zip(frames, rods, strict=True):
         found = det(img)
+        ends.append([])
         c = np.asarray(t["color"]).astype(np.int64)
         tp1 = np.column_stack([t["x1"], t["y1"]]).astype(np.float64)
         tp2 = np.column_stack([t["x2"], t["y2"]]).astype(np.float64)
@@ -261,7 +262,7 @@ def _measure(det, frames: Sequence[np.ndarray], rods: Sequence[Table], tracked: 
                 widths[k].append(float(found["width"][dr[b]]))
                 normals.append(nv)
                 offsets.append(((t1 + t2) / 2 - (b1 + b2) / 2) @ nv)
-                ends += [float(-(t1 - b1) @ u), float((t2 - b2) @ u)]
+                ends[-1] += [float(-(t1 - b1) @ u), float((t2 - b2) @ u)]
     return widths, normals, offsets, ends, (n_hit, n_truth, n_det)
 
 
@@ -438,8 +439,12 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
         a = nn.T @ nn
         if np.linalg.cond(a) < 1e3:
             shift = np.linalg.solve(a, nn.T @ np.array(offsets))
+            # the median over the frames of each frame's median: the rods of one frame may be marked to
+            # another convention (on the real frames 500-502: -1.51, +0.26, +0.28 px; pooled -0.09, while
+            # the frames after them read +0.39)
+            per_frame = [np.median(e) for e in ends if len(e) >= 10] or [np.median(np.concatenate(ends))]
             geometry["bias_px"] = {"shift": [round(float(v), 3) for v in shift],
-                                   "end": round(float(np.median(ends)), 3), "tips": aspect is not None}
+                                   "end": round(float(np.median(per_frame)), 3), "tips": aspect is not None}
     if hull is not None:
         geometry["roi"] = np.round(hull, 1).tolist()
     pal_extra["geometry"] = geometry
