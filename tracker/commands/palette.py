@@ -127,8 +127,7 @@ def run(args: argparse.Namespace) -> int:
     from detect.frames import FrameSource
     from detect.palette_learn import learn_palette
     from tracker import store
-    from tracker.config import (MEASURED_RGB, Color, ConfigError, Palette, default_palette, load_experiment,
-                                load_palette, mixture)
+    from tracker.config import MEASURED_RGB, Color, ConfigError, Palette, default_palette, load_palette
     from tracker.store import Table
 
     if args.experiment and not (args.tips and args.csv):
@@ -173,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
                              "x2": xy[:, 2], "y2": xy[:, 3]})
     aspect = None
     if args.tips:
+        from tracker.config import load_experiment, mixture
+
         if not args.truth:
             exp = load_experiment(existing_file(args.experiment, "experiment")) if args.experiment else mixture()
         aspect = _aspects(palette, exp)
