@@ -255,6 +255,10 @@ class ColorDetector:
         self._end_bias = float(bias.get("end", 0.0))
         if self._shift.shape != (2,) or not np.all(np.isfinite(self._shift)) or not math.isfinite(self._end_bias):
             raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy] and end (px)")
+        self._linear = np.asarray(bias.get("linear", np.eye(2)), dtype=np.float64)
+        if (self._linear.shape != (2, 2) or not np.all(np.isfinite(self._linear))
+                or not 0.5 < np.linalg.det(self._linear) < 2.0):
+            raise ConfigError("palette: geometry.bias_px.linear must be a 2 x 2 matrix near the identity")
         if not isinstance(bias.get("tips", False), bool):
             raise ConfigError("palette: geometry.bias_px.tips must be true or false")
         if bias.get("tips", False) != (self.aspect is not None):
@@ -456,11 +460,14 @@ class ColorDetector:
                 q1, q2 = _own_run(q1, q2, flags, labels, lab, width, top)
             q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths,
                                     dark=(image, wall) if DARK > 0 else None)
-        if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0)):
+        if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0) or np.any(self._linear != np.eye(2))):
+            # the reference rods' convention: their frame (a similarity, or a shift), then their ends
+            q1 = q1 @ self._linear.T + self._shift
+            q2 = q2 @ self._linear.T + self._shift
             d = q2 - q1
             ln = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-            q1 = q1 - self._end_bias * d / ln + self._shift
-            q2 = q2 + self._end_bias * d / ln + self._shift
+            q1 = q1 - self._end_bias * d / ln
+            q2 = q2 + self._end_bias * d / ln
         length = np.linalg.norm(q2 - q1, axis=1)
         ratio = np.log(np.maximum(width, 0.1) / np.maximum(w_exp, 0.1))
         support = np.clip(coverage + 0.5 * occluded, 0.0, 1.0)

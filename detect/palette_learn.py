@@ -34,12 +34,15 @@ from detect._colormodel import MODEL_KEY, ColorModel, Gaussians, bgr_to_lab
 from tracker.config import Color, ConfigError, Palette
 from tracker.store import Table
 
-__all__ = ["fit_gmm", "learn_palette", "pick_distance", "rod_pixel_samples"]
+__all__ = ["fit_gmm", "fit_offset", "learn_palette", "pick_distance", "rod_pixel_samples"]
 
 #: Brightness factors applied to the samples before fitting.
 AUGMENT = (0.92, 1.0, 1.08)
 #: Outlier distances (standard deviations) of the pixel classifier tried on the learning frames.
 MAHALANOBIS = (4.5, 6.0, 8.0, 11.0)
+#: Matched rods from which the offset between detected and reference rods is a similarity (scale, rotation
+#: and shift; below it a shift): the hand rods of ../shared/realdata are 0.2 % larger about the image centre.
+SIMILARITY_RODS = 100
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -225,17 +228,16 @@ def _match(t1, t2, d1, d2, gate):
 
 
 def _measure(det, frames: Sequence[np.ndarray], rods: Sequence[Table], tracked: Sequence[int]):
-    """Detect the learning frames and match the rods (visible >= 0.5) of each tracked colour: per colour the
-    matched detections' widths; per match the rod's unit normal and the offset of its centre along it (rod
-    minus detection); per frame, per matched end its offset along the rod (> 0: the detected end short of
-    the rod's); and (hits, rods, detections).
+    """Detect the learning frames and match the rods (visible >= 0.5) of each tracked colour.
+
+    Returns per colour the matched detections' widths; the matches, (M, 4, 2): the rod's ends and the
+    detection's, in the same order; each match's frame index; and (hits, rods, detections).
     """
     widths: list[list[float]] = [[] for _ in range(len(det.palette))]
-    normals, offsets, ends = [], [], []
+    pairs, frame_of = [], []
     n_truth = n_hit = n_det = 0
-    for img, t in zip(frames, rods, strict=True):
+    for fi, (img, t) in enumerate(zip(frames, rods, strict=True)):
         found = det(img)
-        ends.append([])
         c = np.asarray(t["color"]).astype(np.int64)
         tp1 = np.column_stack([t["x1"], t["y1"]]).astype(np.float64)
         tp2 = np.column_stack([t["x2"], t["y2"]]).astype(np.float64)
@@ -254,16 +256,53 @@ def _measure(det, frames: Sequence[np.ndarray], rods: Sequence[Table], tracked: 
                 same = np.linalg.norm(t1 - b1) + np.linalg.norm(t2 - b2)
                 if same > np.linalg.norm(t1 - b2) + np.linalg.norm(t2 - b1):
                     b1, b2 = b2, b1
-                ln = np.linalg.norm(t2 - t1)
-                if ln < 1e-6:
+                if np.linalg.norm(t2 - t1) < 1e-6:
                     continue
-                u = (t2 - t1) / ln
-                nv = np.array([-u[1], u[0]])
                 widths[k].append(float(found["width"][dr[b]]))
-                normals.append(nv)
-                offsets.append(((t1 + t2) / 2 - (b1 + b2) / 2) @ nv)
-                ends[-1] += [float(-(t1 - b1) @ u), float((t2 - b2) @ u)]
-    return widths, normals, offsets, ends, (n_hit, n_truth, n_det)
+                pairs.append((t1, t2, b1, b2))
+                frame_of.append(fi)
+    return widths, np.array(pairs).reshape(-1, 4, 2), np.array(frame_of, np.int64), (n_hit, n_truth, n_det)
+
+
+def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray) -> dict[str, Any] | None:
+    """The offset between detected and reference rods (an annotation convention): a similarity
+    p -> L p + shift (L a scale and a rotation, ``linear``) fitted by least squares to the rods' centres
+    across the rods (their normal components; along a rod the ends decide), or a shift alone with fewer than
+    `SIMILARITY_RODS` rods; then the end offset along the rods after it, the median over the frames of each
+    frame's median (> 0 lengthens; the rods of one frame may be marked to another convention).
+
+    pairs : (M, 4, 2) reference ends and detected ends (as `_measure` gives them); frame_of : (M,) frame index;
+    centre : (2,) the image centre, px (the fit's origin). Returns {shift, linear, end} or None when the
+    rods' directions do not determine it (fewer than 20 rods, or nearly all parallel).
+    """
+    if len(pairs) < 20:
+        return None
+    t1, t2, b1, b2 = pairs[:, 0], pairs[:, 1], pairs[:, 2], pairs[:, 3]
+    u = (t2 - t1) / np.linalg.norm(t2 - t1, axis=1, keepdims=True)
+    nv = np.column_stack([-u[:, 1], u[:, 0]])
+    p = (b1 + b2) / 2 - centre
+    # n . (L p + t - q) with L = I + [[a, -b], [b, a]]: a (n . p) + b (n . (-p_y, p_x)) + n . t - n . (q - p),
+    # the first two columns scaled to the rods' spread about the centre (a well-conditioned design)
+    r = max(float(np.max(np.abs(p))), 1.0)
+    design = np.column_stack([np.sum(nv * p, axis=1) / r, (nv[:, 1] * p[:, 0] - nv[:, 0] * p[:, 1]) / r, nv])
+    if len(pairs) < SIMILARITY_RODS:
+        design = design[:, 2:]
+    target = np.sum(nv * ((t1 + t2) / 2 - centre - p), axis=1)
+    if np.linalg.cond(design.T @ design) >= 1e3:
+        return None
+    sol = np.linalg.lstsq(design, target, rcond=None)[0]
+    a, b = (sol[0] / r, sol[1] / r) if design.shape[1] == 4 else (0.0, 0.0)
+    lin = np.array([[1.0 + a, -b], [b, 1.0 + a]])
+    shift = sol[-2:] + centre - lin @ centre
+    # the end offsets of the mapped detections
+    m1 = b1 @ lin.T + shift
+    m2 = b2 @ lin.T + shift
+    ends = np.concatenate([np.sum((m1 - t1) * u, axis=1), np.sum((t2 - m2) * u, axis=1)])
+    fr = np.concatenate([frame_of, frame_of])
+    per_frame = [np.median(ends[fr == f]) for f in np.unique(fr) if np.sum(fr == f) >= 10] or [np.median(ends)]
+    return {"shift": [round(float(v), 3) for v in shift],
+            "linear": [[round(float(v), 6) for v in row] for row in lin],
+            "end": round(float(np.median(per_frame)), 3)}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -405,13 +444,13 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     scores = []
     for mm in MAHALANOBIS:
         hits, need, found_n = _measure(ColorDetector(draft, roi=[], max_mahalanobis=mm, aspect=aspect), frames, rods,
-                                       palette.tracked)[4]
+                                       palette.tracked)[3]
         scores.append((2 * hits / max(found_n + need, 1), need))
     pal_extra["background"]["max_mahalanobis"] = pick_distance(MAHALANOBIS, [f for f, _ in scores], scores[0][1])
     draft = Palette(tuple(colors), extra=pal_extra)
     # a detection pass on the learning frames measures the widths (width_px is the expected band width of
     # the fit: measured on the band widths, not the reported ones) and the recall
-    widths, _, _, _, _ = _measure(
+    widths, _, _, _ = _measure(
         ColorDetector(draft, roi=[], width_profiles=False, aspect=aspect), frames, rods, palette.tracked)
     out_colors = []
     for k, col in enumerate(colors):
@@ -431,20 +470,13 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     # the offsets (and the recall on the learning frames) from a second pass with the learned widths and
     # longest rod: the ends of the detector that will use the palette (the widths move them)
     pal_extra["geometry"] = dict(geometry)
-    _, normals, offsets, ends, (n_hit, n_truth, n_det) = _measure(
+    _, pairs, frame_of, (n_hit, n_truth, n_det) = _measure(
         ColorDetector(Palette(tuple(out_colors), extra=pal_extra), roi=[], aspect=aspect), frames, rods,
         palette.tracked)
-    if len(normals) >= 20:
-        nn = np.array(normals)
-        a = nn.T @ nn
-        if np.linalg.cond(a) < 1e3:
-            shift = np.linalg.solve(a, nn.T @ np.array(offsets))
-            # the median over the frames of each frame's median: the rods of one frame may be marked to
-            # another convention (on the real frames 500-502: -1.51, +0.26, +0.28 px; pooled -0.09, while
-            # the frames after them read +0.39)
-            per_frame = [np.median(e) for e in ends if len(e) >= 10] or [np.median(np.concatenate(ends))]
-            geometry["bias_px"] = {"shift": [round(float(v), 3) for v in shift],
-                                   "end": round(float(np.median(per_frame)), 3), "tips": aspect is not None}
+    h, w = frames[0].shape[:2]
+    bias = fit_offset(pairs, frame_of, centre=np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
+    if bias is not None:
+        geometry["bias_px"] = {**bias, "tips": aspect is not None}
     if hull is not None:
         geometry["roi"] = np.round(hull, 1).tolist()
     pal_extra["geometry"] = geometry

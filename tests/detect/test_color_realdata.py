@@ -46,9 +46,10 @@ def test_learned_palette_on_real_frames(tmp_path):
         found.append(Table({"frame": np.full(len(t), n, np.int32), **t.columns}))
     m = detection_metrics(_hand_rods(palette, set(src.numbers)), Table.concat(found))
     assert m.n_truth == 17 * 200
-    # measured: recall 0.843, precision 0.852, median 1.64 px (the issue asks for 0.95, 0.95, 1.5 px; 0.844 /
-    # 0.850 / 1.71 px before the palette's end offset was the median of its frames' and measured with the
-    # learned widths, docs/detection.md "Palette learning"; 0.843 /
+    # measured: recall 0.849, precision 0.857, median 1.53 px (the issue asks for 0.95, 0.95, 1.5 px; 0.843 /
+    # 0.852 / 1.64 px before the palette's offset was a similarity (the hand rods are 0.2 % larger about the
+    # image centre), 0.844 / 0.850 / 1.71 px before its end offset was the median of its frames' and measured
+    # with the learned widths, docs/detection.md "Palette learning"; 0.843 /
     # 0.849 / 1.70 px before the fifth speed round's shorter Hough passes, docs/detection.md); 0.838 /
     # 0.840 / 1.70 px before ends inside their own class went on to where it stops and pieces joined across
     # white objects and glare (docs/detection.md, "Accuracy work: ends inside their own class, joins across
@@ -56,6 +57,6 @@ def test_learned_palette_on_real_frames(tmp_path):
     # rod's colour, 0.819 / 0.817 / 1.66 px before hidden ends went on across dark seams with the length prior
     # (the rods it adds are matched 3-4 px off), 0.80 / 0.80 before components up to 5 rod lengths were
     # decomposed and joins needed only 15 % cover
-    assert m.recall >= 0.841
-    assert m.precision >= 0.846
-    assert m.err_median <= 1.69
+    assert m.recall >= 0.846
+    assert m.precision >= 0.852
+    assert m.err_median <= 1.58

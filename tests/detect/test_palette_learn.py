@@ -6,7 +6,7 @@ from detect_data import render_mixture, stack
 
 from detect._colormodel import ColorModel, Gaussians
 from detect.color import ColorDetector
-from detect.palette_learn import MAHALANOBIS, fit_gmm, learn_palette, pick_distance
+from detect.palette_learn import MAHALANOBIS, SIMILARITY_RODS, fit_gmm, fit_offset, learn_palette, pick_distance
 from detect.stage import aspect_ratios
 from tracker.config import ConfigError, Palette, load_palette, mixture
 from tracker.evaluate import detection_metrics
@@ -75,6 +75,20 @@ def test_the_end_offset_applies_to_the_ends_it_was_learned_on(learned, mixture_f
     np.testing.assert_allclose(ln(longer), ln(base) + 1.0, atol=1e-3)
     with pytest.raises(ConfigError, match="tips"):
         ColorDetector(with_bias(0.0, "yes"))
+    # the reference rods' frame: a similarity, then the end offset
+    extra = dict(learned.extra)
+    lin = [[1.01, -0.002], [0.002, 1.01]]
+    extra["geometry"] = {**extra["geometry"], "bias_px": {"shift": [0.5, -0.25], "linear": lin, "end": 0.0}}
+    mapped = ColorDetector(Palette(learned.colors, extra=extra))(image)
+    extra["geometry"] = {k: v for k, v in extra["geometry"].items() if k != "bias_px"}
+    bare = ColorDetector(Palette(learned.colors, extra=extra))(image)
+    for a, b in (("x1", "y1"), ("x2", "y2")):
+        q = np.column_stack([bare[a], bare[b]]).astype(np.float64)
+        np.testing.assert_allclose(np.column_stack([mapped[a], mapped[b]]), q @ np.array(lin).T + [0.5, -0.25],
+                                   atol=1e-3)
+    extra["geometry"]["bias_px"] = {"linear": [[3.0, 0.0], [0.0, 1.0]]}
+    with pytest.raises(ConfigError, match="linear"):
+        ColorDetector(Palette(learned.colors, extra=extra))
 
 
 def test_learned_fields(learned, tmp_path):
@@ -100,6 +114,46 @@ def test_learned_fields(learned, tmp_path):
     back = load_palette(tmp_path / "p.json")
     lut = ColorModel.from_palette(learned).lut(bits=4)
     np.testing.assert_array_equal(ColorModel.from_palette(back).lut(bits=4), lut)
+
+
+def _offset_pairs(n, *, scale, angle, shift, end, rng, noise=0.3, parallel=False):
+    """n reference rods (ends t1, t2) and their detections: the reference frame is the detections' mapped by
+    the similarity, the reference ends `end` px beyond the mapped detected ones, plus noise."""
+    centre = np.array([639.5, 479.5])
+    c = rng.uniform([50, 50], [1230, 910], (n, 2))
+    th = np.zeros(n) if parallel else rng.uniform(0, np.pi, n)
+    u = np.column_stack([np.cos(th), np.sin(th)])
+    half = rng.uniform(20, 50, n)[:, None]
+    b1, b2 = c - half * u, c + half * u
+    lin = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    m1 = (b1 - centre) @ lin.T + centre + shift
+    m2 = (b2 - centre) @ lin.T + centre + shift
+    du = (m2 - m1) / np.linalg.norm(m2 - m1, axis=1, keepdims=True)
+    t1 = m1 - end * du + rng.normal(0, noise, (n, 2))
+    t2 = m2 + end * du + rng.normal(0, noise, (n, 2))
+    return np.stack([t1, t2, b1, b2], axis=1), np.arange(n) % 3, centre
+
+
+def test_fit_offset_recovers_a_similarity_and_the_end_offset():
+    rng = np.random.default_rng(3)
+    pairs, frames, centre = _offset_pairs(600, scale=1.002, angle=3e-4, shift=[0.9, 0.6], end=0.3, rng=rng)
+    got = fit_offset(pairs, frames, centre=centre)
+    lin = np.array(got["linear"])
+    assert abs(np.hypot(*lin[:, 0]) - 1.002) < 2e-4 and abs(np.arctan2(lin[1, 0], lin[0, 0]) - 3e-4) < 2e-4
+    np.testing.assert_allclose(lin @ centre + got["shift"], centre + [0.9, 0.6], atol=0.05)
+    assert abs(got["end"] - 0.3) < 0.05
+    # one frame marked to another convention (its ends 1.5 px longer) moves the median of the frames' medians
+    # little
+    pairs[frames == 0, 0] -= 1.8 * (pairs[frames == 0, 1] - pairs[frames == 0, 0]) / np.linalg.norm(
+        pairs[frames == 0, 1] - pairs[frames == 0, 0], axis=1, keepdims=True)
+    assert abs(fit_offset(pairs, frames, centre=centre)["end"] - 0.3) < 0.1
+    # few rods: a shift only; parallel rods: undetermined
+    few, fr, _ = _offset_pairs(SIMILARITY_RODS - 1, scale=1.0, angle=0.0, shift=[0.5, -0.2], end=0.0, rng=rng)
+    got = fit_offset(few, fr, centre=centre)
+    assert got["linear"] == [[1.0, -0.0], [0.0, 1.0]] and np.allclose(got["shift"], [0.5, -0.2], atol=0.1)
+    par, fr, _ = _offset_pairs(300, scale=1.0, angle=0.0, shift=[0.5, -0.2], end=0.0, rng=rng, parallel=True)
+    assert fit_offset(par, fr, centre=centre) is None
+    assert fit_offset(few[:19], fr[:19], centre=centre) is None
 
 
 def test_pick_distance_takes_the_widest_within_one_standard_error():
