@@ -429,7 +429,7 @@ class ColorDetector:
         coverage = out[:, 5]
         occluded = out[:, 6]
         if self.aspect is not None and len(out):
-            q1, q2 = _tips(q1, q2, width, self.aspect[lab], out[:, 7].astype(np.int64))
+            q1, q2, tip_shift = _tips(q1, q2, width, self.aspect[lab], out[:, 7].astype(np.int64))
         if self.hidden > 0 and len(out):
             limit = np.full(len(out), np.inf)
             if self.aspect is not None:
@@ -460,6 +460,8 @@ class ColorDetector:
                 q1, q2 = _own_run(q1, q2, flags, labels, lab, width, top)
             q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths,
                                     dark=(image, wall) if DARK > 0 else None)
+            if self.aspect is not None:
+                q1, q2 = _retip(q1, q2, width, self.aspect[lab], flags, tip_shift)
         if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0) or np.any(self._linear != np.eye(2))):
             # the reference rods' convention: their frame (a similarity, or a shift), then their ends
             q1 = q1 @ self._linear.T + self._shift
@@ -728,7 +730,35 @@ def _tips(q1: np.ndarray, q2: np.ndarray, width: np.ndarray, aspect: np.ndarray,
     shift = np.minimum(shift, 0.25 * ln)
     s1 = np.where((refined & 2) > 0, shift, 0.0)
     s2 = np.where((refined & 4) > 0, shift, 0.0)
-    return q1 + s1[:, None] * u, q2 - s2[:, None] * u
+    return q1 + s1[:, None] * u, q2 - s2[:, None] * u, shift
+
+
+def _retip(q1: np.ndarray, q2: np.ndarray, width: np.ndarray, aspect: np.ndarray, refined: np.ndarray,
+           shift: np.ndarray):
+    """The tip of a rod's one free end again, from its length once the other end is carried under the
+    occluder (`_extend_hidden`): `_tips` took sinθ from the visible stretch, shorter than the rod, and moved
+    the free end too far in (on rendered frames 0.6 px short, median, against 0.08 px with both ends free).
+
+    With the tips' length ℓ_t = a w sinθ and the free end's shift (w/2)(1 − sinθ) from its silhouette end
+    (`shift`, where `_tips` put it), the rod's tip-to-tip length is the current one plus `shift` less the new
+    shift: s' = (w/2 − (ℓ + shift) / (2a)) / (1 − 1/(2a)), clipped to [0, w/2] and to a quarter of the length.
+    """
+    one = ((refined & 6) == 2) | ((refined & 6) == 4)
+    ok = one & (aspect > 1.0)
+    if not ok.any():
+        return q1, q2
+    d = q2 - q1
+    ln = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    u = d / ln[:, None]
+    w = np.maximum(width, 0.5)
+    a = np.where(ok, aspect, 2.0)
+    new = (0.5 * w - (ln + shift) / (2.0 * a)) / (1.0 - 1.0 / (2.0 * a))
+    new = np.clip(new, 0.0, 0.5 * w)
+    new = np.minimum(new, 0.25 * (ln + shift))
+    move = np.where(ok, shift - new, 0.0)  # > 0: the free end moves out
+    m1 = np.where((refined & 2) > 0, move, 0.0)
+    m2 = np.where((refined & 4) > 0, move, 0.0)
+    return q1 - m1[:, None] * u, q2 + m2[:, None] * u
 
 
 def _inside(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
