@@ -432,3 +432,28 @@ def test_percentile_and_median_are_numpys():
         for q in (25, 40, 50, 75, 99):
             assert _percentile(v, q) == float(np.percentile(v, q))
         assert _median(v) == float(np.median(v))
+
+
+def test_retip_places_a_lone_free_end_from_the_carried_length():
+    """A thin rod (a = 13.3, w = 7.5 px) whose tips lie 80 px apart, along x: its free end's silhouette end at
+    x = 0, its tip (w/2)(1 - sin) inside it; the other end hidden. `_tips` sees only the 50 px visible
+    stretch and moves the free end too far in; with the hidden end carried to the true tip, `_retip` puts the
+    free end on its tip. Ends free on both sides or on neither are left alone."""
+    from detect.color import _retip, _tips
+
+    a, w, lt = 13.3, 7.5, 80.0
+    tip = 0.5 * w * (1 - lt / (a * w))
+    q1 = np.array([[0.0, 0.0], [0.0, 10.0], [0.0, 20.0]])
+    q2 = np.array([[50.0, 0.0], [lt + 2 * tip, 10.0], [50.0, 20.0]])
+    flags = np.array([2, 6, 0])
+    width, aspect = np.full(3, w), np.full(3, a)
+    t1, t2, shift = _tips(q1, q2, width, aspect, flags)
+    assert t1[0, 0] > tip + 1.0  # too far in
+    np.testing.assert_allclose(t1[1], [tip, 10.0])
+    np.testing.assert_allclose(t2[1], [lt + tip, 10.0])
+    t2[0] = [tip + lt, 0.0]  # the hidden end carried to its tip
+    r1, r2 = _retip(t1, t2, width, aspect, flags, shift)
+    np.testing.assert_allclose(r1[0], [tip, 0.0], atol=1e-9)
+    np.testing.assert_allclose(r2[0], t2[0])
+    np.testing.assert_array_equal(r1[1:], t1[1:])
+    np.testing.assert_array_equal(r2[1:], t2[1:])
