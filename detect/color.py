@@ -251,14 +251,17 @@ class ColorDetector:
             if w is not None:
                 self._learned_width[i + 1] = float(_positive(w, f"palette: colour '{c.name}': width_px"))
         bias = geometry.get("bias_px", {}) or {}
-        self._shift = np.asarray(bias.get("shift", (0.0, 0.0)), dtype=np.float64)
-        self._end_bias = float(bias.get("end", 0.0))
+        try:
+            self._shift = np.asarray(bias.get("shift", (0.0, 0.0)), dtype=np.float64)
+            self._end_bias = float(bias.get("end", 0.0))
+            self._linear = np.asarray(bias.get("linear", np.eye(2)), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ConfigError("palette: geometry.bias_px: shift, end and linear must be numbers") from None
         if self._shift.shape != (2,) or not np.all(np.isfinite(self._shift)) or not math.isfinite(self._end_bias):
             raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy] and end (px)")
-        self._linear = np.asarray(bias.get("linear", np.eye(2)), dtype=np.float64)
         if (self._linear.shape != (2, 2) or not np.all(np.isfinite(self._linear))
-                or not 0.5 < np.linalg.det(self._linear) < 2.0):
-            raise ConfigError("palette: geometry.bias_px.linear must be a 2 x 2 matrix near the identity")
+                or np.max(np.abs(self._linear - np.eye(2))) > 0.05):
+            raise ConfigError("palette: geometry.bias_px.linear must be a 2 x 2 matrix within 0.05 of the identity")
         if not isinstance(bias.get("tips", False), bool):
             raise ConfigError("palette: geometry.bias_px.tips must be true or false")
         if bias.get("tips", False) != (self.aspect is not None):

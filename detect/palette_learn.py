@@ -15,8 +15,9 @@ Fields written (docs/detection.md):
 - palette ``extra["background"]``: ``lab_gmm``, ``wall_rgb`` (the wall colour at the learned exposure),
   ``priors`` (per colour and background, the share of the frame), ``max_mahalanobis`` (the outlier
   distance of the classifier that detects best on the learning frames, of `MAHALANOBIS`);
-- palette ``extra["geometry"]``: ``max_length_px``, ``roi`` (polygon, px), ``bias_px`` {shift [dx, dy], end,
-  tips (learned on the capsules' tips, `aspect`, or on the silhouette's ends)};
+- palette ``extra["geometry"]``: ``max_length_px``, ``roi`` (polygon, px), ``bias_px`` {shift [dx, dy],
+  linear (2 x 2: the reference rods' frame is linear @ p + shift), end, tips (learned on the capsules' tips,
+  `aspect`, or on the silhouette's ends)};
 - palette ``extra["learned"]``: frames, number of rods, and the detection metrics on the learning frames.
 """
 
@@ -43,6 +44,8 @@ MAHALANOBIS = (4.5, 6.0, 8.0, 11.0)
 #: Matched rods from which the offset between detected and reference rods is a similarity (scale, rotation
 #: and shift; below it a shift): the hand rods of ../shared/realdata are 0.2 % larger about the image centre.
 SIMILARITY_RODS = 100
+#: Largest scale change or rotation (1 %, 0.01 rad) of that similarity; a larger one is a shift alone.
+MAX_SIMILARITY = 0.01
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -268,8 +271,10 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray) -
     """The offset between detected and reference rods (an annotation convention): a similarity
     p -> L p + shift (L a scale and a rotation, ``linear``) fitted by least squares to the rods' centres
     across the rods (their normal components; along a rod the ends decide), or a shift alone with fewer than
-    `SIMILARITY_RODS` rods; then the end offset along the rods after it, the median over the frames of each
-    frame's median (> 0 lengthens; the rods of one frame may be marked to another convention).
+    `SIMILARITY_RODS` rods, where the rods do not determine the similarity, or where it would change the
+    scale or turn by more than `MAX_SIMILARITY`; then the end offset along the rods after it, the median over
+    the frames of each frame's median (> 0 lengthens; the rods of one frame may be marked to another
+    convention).
 
     pairs : (M, 4, 2) reference ends and detected ends (as `_measure` gives them); frame_of : (M,) frame index;
     centre : (2,) the image centre, px (the fit's origin). Returns {shift, linear, end} or None when the
@@ -285,14 +290,21 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray) -
     # the first two columns scaled to the rods' spread about the centre (a well-conditioned design)
     r = max(float(np.max(np.abs(p))), 1.0)
     design = np.column_stack([np.sum(nv * p, axis=1) / r, (nv[:, 1] * p[:, 0] - nv[:, 0] * p[:, 1]) / r, nv])
-    if len(pairs) < SIMILARITY_RODS:
-        design = design[:, 2:]
     target = np.sum(nv * ((t1 + t2) / 2 - centre - p), axis=1)
-    if np.linalg.cond(design.T @ design) >= 1e3:
-        return None
-    sol = np.linalg.lstsq(design, target, rcond=None)[0]
-    a, b = (sol[0] / r, sol[1] / r) if design.shape[1] == 4 else (0.0, 0.0)
-    lin = np.array([[1.0 + a, -b], [b, 1.0 + a]])
+    a = b = 0.0
+    sol = None
+    if len(pairs) >= SIMILARITY_RODS and np.linalg.cond(design.T @ design) < 1e3:
+        sol = np.linalg.lstsq(design, target, rcond=None)[0]
+        a, b = sol[0] / r, sol[1] / r
+        if max(abs(a), abs(b)) > MAX_SIMILARITY:
+            # rods in a small patch fit a scale that holds only there: a shift alone
+            sol = None
+            a = b = 0.0
+    if sol is None:
+        if np.linalg.cond(design[:, 2:].T @ design[:, 2:]) >= 1e3:
+            return None
+        sol = np.linalg.lstsq(design[:, 2:], target, rcond=None)[0]
+    lin = np.array([[1.0 + a, 0.0 - b], [b, 1.0 + a]])
     shift = sol[-2:] + centre - lin @ centre
     # the end offsets of the mapped detections
     m1 = b1 @ lin.T + shift
@@ -449,7 +461,7 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     pal_extra["background"]["max_mahalanobis"] = pick_distance(MAHALANOBIS, [f for f, _ in scores], scores[0][1])
     draft = Palette(tuple(colors), extra=pal_extra)
     # a detection pass on the learning frames measures the widths (width_px is the expected band width of
-    # the fit: measured on the band widths, not the reported ones) and the recall
+    # the fit: measured on the band widths, not the reported ones)
     widths, _, _, _ = _measure(
         ColorDetector(draft, roi=[], width_profiles=False, aspect=aspect), frames, rods, palette.tracked)
     out_colors = []

@@ -10,7 +10,7 @@ import pytest
 from detect.stage import detect_experiment, detect_frames
 from tracker import store
 from tracker.cli import main
-from tracker.config import mixture
+from tracker.config import Color, Palette, mixture
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def test_detect_frames_validates(frame_dir):
         detect_experiment(frame_dir, cam="a/b", out=frame_dir.parent / "x.h5")
 
 
-def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_path):
+def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_path, capsys):
     exp = mixture()
     path = tmp_path / "rods.csv"
     with open(path, "w", newline="") as fh:
@@ -112,8 +112,24 @@ def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_p
     bias = load_palette(tips).extra["geometry"]["bias_px"]
     # measured on this frame: end offsets -0.27 px (silhouette ends) and +0.32 px (tips)
     assert bias["tips"] is True and abs(bias["end"]) < 0.6
-    assert main(["palette", "learn", str(frame_dir), "--csv", str(path), "--experiment", str(pal_json),
+    # the aspect ratios from an experiment JSON: the same as the preset's
+    exp_json = tmp_path / "mixture.json"
+    exp.save(exp_json)
+    tips2 = tmp_path / "tips2.json"
+    assert main(["palette", "learn", str(frame_dir), "--csv", str(path), "--palette", str(pal_json),
+                 "--frames-range", "0:1", "--tips", "--experiment", str(exp_json), "--out", str(tips2),
+                 "--quiet"]) == 0
+    assert load_palette(tips2).extra["geometry"]["bias_px"] == bias
+    # --experiment without --tips, or with --truth; a colour the experiment does not know
+    for extra in (["--csv", str(path), "--experiment", str(exp_json)],
+                  ["--truth", str(tmp_path / "sim.h5"), "--tips", "--experiment", str(exp_json)]):
+        assert main(["palette", "learn", str(frame_dir), *extra, "--out", str(tmp_path / "e.json"), "--quiet"]) == 2
+        assert "--experiment" in capsys.readouterr().err
+    teal = tmp_path / "teal.json"
+    Palette((*exp.palette.colors, Color("teal", (0, 128, 128), True))).save(teal)
+    assert main(["palette", "learn", str(frame_dir), "--csv", str(path), "--palette", str(teal), "--tips",
                  "--out", str(tmp_path / "e.json"), "--quiet"]) == 2
+    assert "teal" in capsys.readouterr().err
     assert not (tmp_path / "e.json").exists()
     # an unknown colour in the CSV without --palette
     bad = tmp_path / "bad.csv"

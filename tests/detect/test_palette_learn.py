@@ -38,7 +38,7 @@ def test_learned_palette_detects_as_well_as_the_hand_palette(learned, six_frames
         det = ColorDetector(pal, aspect=aspect_ratios(exp))
         res[name] = detection_metrics(truth, stack([det(im) for im, _ in six_frames]),
                                       tracked=exp.palette.tracked)
-    # measured: hand 0.851 / 0.822 / 1.07 px, learned 0.840 / 0.823 / 0.92 px (recall / precision / median);
+    # measured: hand 0.851 / 0.822 / 1.07 px, learned 0.840 / 0.823 / 0.90 px (recall / precision / median);
     # learned without `aspect` its end offset, -0.81 px, was the tips' correction, applied a second time:
     # 0.827 / 0.817 / 1.22 px (docs/detection.md)
     assert res["learned"].recall >= res["hand"].recall - 0.03
@@ -78,17 +78,22 @@ def test_the_end_offset_applies_to_the_ends_it_was_learned_on(learned, mixture_f
     # the reference rods' frame: a similarity, then the end offset
     extra = dict(learned.extra)
     lin = [[1.01, -0.002], [0.002, 1.01]]
-    extra["geometry"] = {**extra["geometry"], "bias_px": {"shift": [0.5, -0.25], "linear": lin, "end": 0.0}}
+    extra["geometry"] = {**extra["geometry"], "bias_px": {"shift": [0.5, -0.25], "linear": lin, "end": 0.7}}
     mapped = ColorDetector(Palette(learned.colors, extra=extra))(image)
     extra["geometry"] = {k: v for k, v in extra["geometry"].items() if k != "bias_px"}
     bare = ColorDetector(Palette(learned.colors, extra=extra))(image)
-    for a, b in (("x1", "y1"), ("x2", "y2")):
-        q = np.column_stack([bare[a], bare[b]]).astype(np.float64)
-        np.testing.assert_allclose(np.column_stack([mapped[a], mapped[b]]), q @ np.array(lin).T + [0.5, -0.25],
-                                   atol=1e-3)
-    extra["geometry"]["bias_px"] = {"linear": [[3.0, 0.0], [0.0, 1.0]]}
-    with pytest.raises(ConfigError, match="linear"):
-        ColorDetector(Palette(learned.colors, extra=extra))
+    q1, q2 = (np.column_stack([bare[a], bare[b]]).astype(np.float64) @ np.array(lin).T + [0.5, -0.25]
+              for a, b in (("x1", "y1"), ("x2", "y2")))
+    du = (q2 - q1) / np.linalg.norm(q2 - q1, axis=1, keepdims=True)
+    want = np.hstack([q1 - 0.7 * du, q2 + 0.7 * du])
+    got = np.column_stack([mapped[c] for c in ("x1", "y1", "x2", "y2")]).astype(np.float64)
+    # every rod of the bare detector, mapped and lengthened (the longer rods may pass the length limit: more)
+    assert len(got) >= len(want) > 50
+    assert np.max(np.min(np.abs(got[None] - want[:, None]).max(axis=2), axis=1)) < 1e-3
+    for bad in ([[3.0, 0.0], [0.0, 1.0]], [[0.0, -1.0], [1.0, 0.0]], "yes"):
+        extra["geometry"]["bias_px"] = {"linear": bad}
+        with pytest.raises(ConfigError, match="linear"):
+            ColorDetector(Palette(learned.colors, extra=extra))
 
 
 def test_learned_fields(learned, tmp_path):
@@ -143,14 +148,21 @@ def test_fit_offset_recovers_a_similarity_and_the_end_offset():
     np.testing.assert_allclose(lin @ centre + got["shift"], centre + [0.9, 0.6], atol=0.05)
     assert abs(got["end"] - 0.3) < 0.05
     # one frame marked to another convention (its ends 1.5 px longer) moves the median of the frames' medians
-    # little
-    pairs[frames == 0, 0] -= 1.8 * (pairs[frames == 0, 1] - pairs[frames == 0, 0]) / np.linalg.norm(
-        pairs[frames == 0, 1] - pairs[frames == 0, 0], axis=1, keepdims=True)
-    assert abs(fit_offset(pairs, frames, centre=centre)["end"] - 0.3) < 0.1
+    # little (the pooled median by 0.3 px)
+    f0 = frames == 0
+    du = (pairs[f0, 1] - pairs[f0, 0]) / np.linalg.norm(pairs[f0, 1] - pairs[f0, 0], axis=1, keepdims=True)
+    pairs[f0, 0] -= 1.5 * du
+    pairs[f0, 1] += 1.5 * du
+    assert abs(fit_offset(pairs, frames, centre=centre)["end"] - 0.3) < 0.06
+    # rods in a small patch near a corner: a shift alone
+    patch = pairs.copy()
+    patch[:, :, :] = (patch - [50, 50]) * 0.08 + [1100, 800]
+    got = fit_offset(patch, frames, centre=centre)
+    assert got is None or got["linear"] == [[1.0, 0.0], [0.0, 1.0]]
     # few rods: a shift only; parallel rods: undetermined
     few, fr, _ = _offset_pairs(SIMILARITY_RODS - 1, scale=1.0, angle=0.0, shift=[0.5, -0.2], end=0.0, rng=rng)
     got = fit_offset(few, fr, centre=centre)
-    assert got["linear"] == [[1.0, -0.0], [0.0, 1.0]] and np.allclose(got["shift"], [0.5, -0.2], atol=0.1)
+    assert got["linear"] == [[1.0, 0.0], [0.0, 1.0]] and np.allclose(got["shift"], [0.5, -0.2], atol=0.1)
     par, fr, _ = _offset_pairs(300, scale=1.0, angle=0.0, shift=[0.5, -0.2], end=0.0, rng=rng, parallel=True)
     assert fit_offset(par, fr, centre=centre) is None
     assert fit_offset(few[:19], fr[:19], centre=centre) is None
