@@ -251,19 +251,7 @@ class ColorDetector:
             if w is not None:
                 self._learned_width[i + 1] = float(_positive(w, f"palette: colour '{c.name}': width_px"))
         bias = geometry.get("bias_px", {}) or {}
-        try:
-            self._shift = np.asarray(bias.get("shift", (0.0, 0.0)), dtype=np.float64)
-            self._end_bias = float(bias.get("end", 0.0))
-            self._linear = np.asarray(bias.get("linear", np.eye(2)), dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ConfigError("palette: geometry.bias_px: shift, end and linear must be numbers") from None
-        if self._shift.shape != (2,) or not np.all(np.isfinite(self._shift)) or not math.isfinite(self._end_bias):
-            raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy] and end (px)")
-        if (self._linear.shape != (2, 2) or not np.all(np.isfinite(self._linear))
-                or np.max(np.abs(self._linear - np.eye(2))) > 0.05):
-            raise ConfigError("palette: geometry.bias_px.linear must be a 2 x 2 matrix within 0.05 of the identity")
-        if not isinstance(bias.get("tips", False), bool):
-            raise ConfigError("palette: geometry.bias_px.tips must be true or false")
+        self._linear, self._shift, self._end_bias = reference_frame(palette)
         if bias.get("tips", False) != (self.aspect is not None):
             # the end offset was measured on ends of the other kind (silhouette ends against tips, or the
             # reverse): it holds the tips' own correction, which `aspect` applies or leaves out here
@@ -714,6 +702,33 @@ def _length_prior(ln: np.ndarray, room: np.ndarray, lengths: np.ndarray) -> np.n
     first = np.argmax(at, axis=1)
     last = len(steps) - 1 - np.argmax(at[:, ::-1], axis=1)
     return np.minimum(0.5 * (steps[first] + steps[last]), room)
+
+
+def reference_frame(palette: Palette) -> tuple[np.ndarray, np.ndarray, float]:
+    """A palette's learned offset between detected and reference rods (``geometry.bias_px``, learned by
+    `detect.palette_learn.learn_palette`): the reference rods' frame p -> linear @ p + shift, and the end
+    offset along the rods (px, > 0 lengthens). The identity, (0, 0) and 0 without one.
+
+    Raises
+    ------
+    tracker.config.ConfigError
+        Fields that are not numbers of the right shape, a `linear` farther than 0.05 from the identity, a
+        `tips` that is not a bool.
+    """
+    bias = (palette.extra.get("geometry", {}) or {}).get("bias_px", {}) or {}
+    try:
+        shift = np.asarray(bias.get("shift", (0.0, 0.0)), dtype=np.float64)
+        end = float(bias.get("end", 0.0))
+        linear = np.asarray(bias.get("linear", np.eye(2)), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError("palette: geometry.bias_px: shift, end and linear must be numbers") from None
+    if shift.shape != (2,) or not np.all(np.isfinite(shift)) or not math.isfinite(end):
+        raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy] and end (px)")
+    if linear.shape != (2, 2) or not np.all(np.isfinite(linear)) or np.max(np.abs(linear - np.eye(2))) > 0.05:
+        raise ConfigError("palette: geometry.bias_px.linear must be a 2 x 2 matrix within 0.05 of the identity")
+    if not isinstance(bias.get("tips", False), bool):
+        raise ConfigError("palette: geometry.bias_px.tips must be true or false")
+    return linear, shift, end
 
 
 def _tips(q1: np.ndarray, q2: np.ndarray, width: np.ndarray, aspect: np.ndarray, refined: np.ndarray):

@@ -188,7 +188,10 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
         BGR frames (any sizes; frames of one size are batched together).
     palette : tracker.config.Palette
         Output colours: a rod's ``color`` is the index of its colour (by name) in this palette; every
-        tracked colour must be a class of the model.
+        tracked colour must be a class of the model. A learned palette's frame of the reference rods
+        (``geometry.bias_px``: linear, shift) maps the ends of a model trained on labels in the image's frame
+        (``training["labels"]``: rendered frames, or ``train-detector --palette``), as the colour detector's
+        (not its end offset, which is the colour detector's own).
     model : path-like or KeypointModel, optional
         Model file (default: the shipped model, `detect.keypoint.io.SHIPPED_MODEL`).
     device : str or torch.device, optional
@@ -234,6 +237,17 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
         from detect.color import _cached_detector  # the colour detector's pixel classifier, built once
 
         colours = _cached_detector(json.dumps(palette.to_dict(), sort_keys=True), "{}")
+    # a learned palette's frame of the reference rods (`detect.color.reference_frame`), for a model trained
+    # on labels in the image's frame (rendered truth, or hand-corrected rods mapped back, `training["labels"]`;
+    # a model fine-tuned on rods as marked gives their frame already); the end offset is the colour
+    # detector's own and not applied
+    frame_map = None
+    if km.training.get("labels", "reference" if km.training.get("real_frames") else "image") == "image":
+        from detect.color import reference_frame
+
+        linear, shift, _ = reference_frame(palette)
+        if np.any(linear != np.eye(2)) or np.any(shift != 0.0):
+            frame_map = (linear, shift)
     pending: list[tuple[int, np.ndarray]] = []
     results: dict[int, Table] = {}
 
@@ -258,6 +272,9 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
                         pal = to_pal[r["cls"]]
                         own = np.where(main_group[r["cls"]] & (pal >= 0), pal + 1, -1)
                         r["p1"], r["p2"], _ = refine_ends(labels, r["p1"], r["p2"], own)
+                if frame_map is not None and len(r["cls"]):
+                    r["p1"] = r["p1"] @ frame_map[0].T + frame_map[1]
+                    r["p2"] = r["p2"] @ frame_map[0].T + frame_map[1]
                 results[k] = _table(r, to_pal, expected)
         pending.clear()
 

@@ -352,7 +352,7 @@ def train_detector(out: str | os.PathLike, *, experiment: Experiment | None = No
                    batch: int = 16, crop: int = 160, crops_per_frame: int = 8,
                    threads: int | None = None, loader_workers: int = 1, device: str | None = None,
                    evaluate: Callable[[KeypointModel], Mapping[str, Any]] | None = None,
-                   command: str | None = None, quiet: bool = False) -> KeypointModel:
+                   command: str | None = None, labels: str | None = None, quiet: bool = False) -> KeypointModel:
     """Render training frames, train (or fine-tune) the keypoint detector and write the model file.
 
     Parameters
@@ -388,6 +388,11 @@ def train_detector(out: str | os.PathLike, *, experiment: Experiment | None = No
         (the command line measures `tracker.evaluate.detection_metrics` on held-out rendered frames).
     command : str, optional
         The command line, recorded in the model file.
+    labels : {"image", "reference"}, optional
+        The frame the labels' ends are in, recorded as ``training["labels"]``: the image's (rendered truth,
+        or hand-corrected rods mapped back from a learned palette's reference frame) or the reference rods'
+        (hand-corrected rods as marked). Default: "reference" with `real` frames, else "image".
+        `detect.keypoint.infer` maps a model's ends into a learned palette's reference frame only for "image".
     quiet : bool
 
     Returns
@@ -425,7 +430,12 @@ def train_detector(out: str | os.PathLike, *, experiment: Experiment | None = No
         per_frame = [crops_per_frame] * len(rendered) + [n_real] * len(real)
     else:
         per_frame = [crops_per_frame] * len(all_frames)
+    if labels is None:
+        labels = "reference" if real else "image"
+    if labels not in ("image", "reference"):
+        raise ValueError(f"labels: must be 'image' or 'reference', got {labels!r}")
     info = {"command": command, "experiment": experiment.name, "rendered_frames": frames, "real_frames": len(real),
+            "labels": labels,
             "render_seeds": [int(s) for s in _seeds(seed, frames)], "render_seconds": round(render_s, 1),
             "init": str(getattr(start, "path", None)) if start is not None else None}
     # regression groups: the tracked colours and the untracked (black) rods

@@ -16,6 +16,7 @@ torch = pytest.importorskip("torch")
 
 from detect.frames import FrameSource  # noqa: E402
 from detect.keypoint.infer import detect_frames_keypoint  # noqa: E402
+from detect.keypoint.io import load_model  # noqa: E402
 from tracker.cli import main  # noqa: E402
 from tracker.config import load_palette  # noqa: E402
 from tracker.evaluate import detection_metrics  # noqa: E402
@@ -25,13 +26,15 @@ REAL = Path(__file__).resolve().parents[3] / "shared" / "realdata"
 pytestmark = [pytest.mark.realdata, pytest.mark.slow, pytest.mark.keypoint,
               pytest.mark.skipif(not (REAL / "rods_gp3.csv").is_file(), reason="../shared/realdata is absent")]
 
-#: Measured (docs/keypoint.md), the seven colours (black apart): recall 0.710 -> 0.750, precision 0.693 ->
-#: 0.706, median endpoint error 2.37 -> 2.28 px; black: precision 0.355 -> 0.618 at the same recall (0.75).
+#: Measured (docs/keypoint.md), the seven colours (black apart): recall 0.721 -> 0.769, precision 0.704 ->
+#: 0.724, median endpoint error 1.83 -> 1.75 px; black: precision 0.358 -> 0.622 at the same recall (0.75)
+#: (ends in the palette's frame of the hand rods; 0.710 -> 0.750, 0.693 -> 0.706, 2.37 -> 2.28 px before).
 GAIN_RECALL = 0.025
 GAIN_BLACK_PRECISION = 0.15
-#: Fine-tuning the shipped model on frames 500-509 (50 epochs, 250 steps), measured on frames 510-519
-#: (docs/keypoint.md): the seven colours' precision 0.712 -> 0.787 at the same recall (0.770 -> 0.773),
-#: black 0.649 -> 0.823 (recall 0.776 -> 0.780), median endpoint error 2.13 -> 2.04 px.
+#: Fine-tuning the shipped model on frames 500-509 (50 epochs, 250 steps; the labels mapped back to the image's
+#: frame with the palette), measured on frames 510-519 (docs/keypoint.md): the seven colours' precision
+#: 0.724 -> 0.793 at about the same recall (0.783 -> 0.775), black 0.656 -> 0.819 (recall 0.784 -> 0.796),
+#: median endpoint error 1.60 -> 1.46 px (without --palette the tuned model reads 0.773 / 0.787 / 2.04 px).
 TUNED_GAIN_PRECISION = 0.05
 TUNED_GAIN_BLACK_PRECISION = 0.1
 
@@ -79,9 +82,13 @@ def test_the_colour_check_on_real_frames(palette):
 
 def test_fine_tuning_on_hand_corrected_frames(palette, tmp_path):
     tuned = tmp_path / "tuned.pt"
+    # the hand rods mapped back from the palette's frame of the reference rods (0.22 % larger than the image),
+    # in which both models' ends are reported
+    palette.save(tmp_path / "gp3.json")
     assert main(["train-detector", "--csv", str(REAL / "rods_gp3.csv"), "--frames-dir", str(REAL / "gp3"),
-                 "--frames-range", "500:510", "--epochs", "50", "--threads", "1", "--out", str(tuned),
-                 "--quiet"]) == 0
+                 "--frames-range", "500:510", "--epochs", "50", "--threads", "1", "--palette",
+                 str(tmp_path / "gp3.json"), "--out", str(tuned), "--quiet"]) == 0
+    assert load_model(tuned).training["labels"] == "image"
     res = _scores(palette, 510, 520, shipped={}, tuned={"model": tuned})
     (before, before_black), (after, after_black) = res["shipped"], res["tuned"]
     assert before.n_truth == 10 * 175

@@ -43,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     real.add_argument("--cam", default=None, help="camera of the labels (--finetune: required; CSV: the first)")
     real.add_argument("--frames-range", dest="frame_range", default=None, metavar="A:B",
                       help="labelled frames to use (B exclusive)")
+    real.add_argument("--palette", default=None, metavar="P.json",
+                      help="the learned palette whose frame of the reference rods the labels are in (rodtrack palette "
+                           "learn): they are mapped back to the image's frame for training, and the model's ends "
+                           "are mapped into it again when it detects with that palette")
     real.add_argument("--init", default=None, help="model to start from (default with real frames: the shipped one)")
     t = p.add_argument_group("training")
     t.add_argument("--batch", type=int, default=16)
@@ -185,6 +189,23 @@ def _real_frames(args: argparse.Namespace, classes: list[str]) -> list:
     return _particletracking_labels(path, frames, classes, args.cam, rng)
 
 
+def _to_image_frame(real: list, palette_path: str) -> list:
+    """The labels of hand-corrected frames mapped from the reference rods' frame of a learned palette
+    (`detect.color.reference_frame`: p_ref = L p + shift) back to the image's.
+    """
+    import dataclasses
+
+    import numpy as np
+
+    from detect.color import reference_frame
+    from tracker.commands._common import existing_file
+    from tracker.config import load_palette
+
+    linear, shift, _ = reference_frame(load_palette(existing_file(palette_path, "palette")))
+    inv = np.linalg.inv(linear)
+    return [dataclasses.replace(f, p1=(f.p1 - shift) @ inv.T, p2=(f.p2 - shift) @ inv.T) for f in real]
+
+
 def _command_line(args: argparse.Namespace) -> str:
     """The command with the options as parsed (recorded in the model file)."""
     skip = {"_module", "_name", "quiet", "scheduler"}
@@ -221,6 +242,12 @@ def run(args: argparse.Namespace) -> int:
     init = args.init if args.init else (SHIPPED_MODEL if tuning else None)
     classes = load_model(init).classes if init is not None else experiment.palette.names
     real = _real_frames(args, classes)
+    labels = "reference" if real else "image"
+    if args.palette:
+        if not tuning:
+            raise ValueError("--palette: only with hand-corrected rods (--csv or --finetune)")
+        real = _to_image_frame(real, args.palette)
+        labels = "image"
     frames = args.frames if args.frames is not None else (0 if tuning else 200)
     if frames < 0:
         raise ValueError(f"--frames: must be >= 0, got {frames}")
@@ -235,7 +262,7 @@ def run(args: argparse.Namespace) -> int:
                            lr=args.lr, batch=args.batch, crop=args.crop, crops_per_frame=args.crops_per_frame,
                            threads=args.threads, device=args.device,
                            evaluate=evaluate if args.eval_frames and frames else None,
-                           command=command, quiet=args.quiet)
+                           command=command, labels=labels, quiet=args.quiet)
     if not args.quiet:
         tr = model.training
         print(f"{args.out}: {len(model.classes)} classes, {tr.get('rendered_frames')} rendered + "
