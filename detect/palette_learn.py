@@ -277,8 +277,9 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray) -
     convention).
 
     pairs : (M, 4, 2) reference ends and detected ends (as `_measure` gives them); frame_of : (M,) frame index;
-    centre : (2,) the image centre, px (the fit's origin). Returns {shift, linear, end} or None when the
-    rods' directions do not determine it (fewer than 20 rods, or nearly all parallel).
+    centre : (2,) the image centre, px (the fit's origin). Returns {shift, linear, end, end_by_frame (frame
+    index -> that frame's median, frames with 10 ends or more)} or None when the rods' directions do not
+    determine it (fewer than 20 rods, or nearly all parallel).
     """
     if len(pairs) < 20:
         return None
@@ -311,10 +312,11 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray) -
     m2 = b2 @ lin.T + shift
     ends = np.concatenate([np.sum((m1 - t1) * u, axis=1), np.sum((t2 - m2) * u, axis=1)])
     fr = np.concatenate([frame_of, frame_of])
-    per_frame = [np.median(ends[fr == f]) for f in np.unique(fr) if np.sum(fr == f) >= 10] or [np.median(ends)]
+    by_frame = {int(f): float(np.median(ends[fr == f])) for f in np.unique(fr) if np.sum(fr == f) >= 10}
+    end = float(np.median(list(by_frame.values()))) if by_frame else float(np.median(ends))
     return {"shift": [round(float(v), 3) for v in shift],
             "linear": [[round(float(v), 6) for v in row] for row in lin],
-            "end": round(float(np.median(per_frame)), 3)}
+            "end": round(end, 3), "end_by_frame": {f: round(v, 3) for f, v in by_frame.items()}}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -487,7 +489,9 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
         palette.tracked)
     h, w = frames[0].shape[:2]
     bias = fit_offset(pairs, frame_of, centre=np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
+    end_by_frame = {}
     if bias is not None:
+        end_by_frame = bias.pop("end_by_frame")
         geometry["bias_px"] = {**bias, "tips": aspect is not None}
     if hull is not None:
         geometry["roi"] = np.round(hull, 1).tolist()
@@ -496,6 +500,8 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
         "frames": len(frames), "rods": int(sum(len(t) for t in rods)), "samples": counts,
         "recall_on_learning_frames": round(n_hit / n_truth, 4) if n_truth else None,
         "detections_on_learning_frames": n_det,
+        # per learning frame (in the order given) the median end offset, px (None: too few rods matched)
+        "end_offset_by_frame": [end_by_frame.get(i) for i in range(len(frames))],
     }
     try:
         return Palette(tuple(out_colors), extra=pal_extra)

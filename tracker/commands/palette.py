@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from pathlib import Path
 
 from tracker.commands._common import existing_file, frame_range
@@ -18,6 +19,9 @@ rods are known: hand-corrected rods in a CSV (frame, color, x1, y1, x2, y2 per r
 rods_df_<colour>.csv folder with --cam) or the truth of a simulated drop (--truth sim.h5 --cam cam1). Give
 3 or so frames (--frames-range); the result goes to `rodtrack detect --palette`."""
 
+#: A learning frame whose rods' median end offset differs from the frames' median by more than this (px) is
+#: named in a warning (the hand rods of real frame 500 are marked 1.7 px shorter at each end than the others).
+ODD_FRAME_PX = 1.0
 #: Columns of the flat rods CSV (``particle`` and others are ignored).
 FLAT_COLUMNS = ("frame", "color", "x1", "y1", "x2", "y2")
 
@@ -185,6 +189,16 @@ def run(args: argparse.Namespace) -> int:
     learned = learn_palette(images, [rods[n] for n in numbers], palette=palette, seed=args.seed, aspect=aspect)
     learned.extra["learned"]["frame_numbers"] = numbers
     learned.save(args.out)
+    offsets = learned.extra["learned"].get("end_offset_by_frame") or []
+    known = [v for v in offsets if v is not None]
+    if len(known) >= 2:
+        mid = float(np.median(known))
+        for n, v in zip(numbers, offsets, strict=True):
+            if v is not None and abs(v - mid) > ODD_FRAME_PX:
+                print(f"rodtrack palette learn: frame {n}: its rods are marked {abs(v):.2f} px "
+                      f"{'longer' if v > 0 else 'shorter'} at each end than the detector finds them, the frames' "
+                      f"median {abs(mid):.2f} px {'longer' if mid > 0 else 'shorter'}: marked to another "
+                      "convention? (the palette's end offset is the frames' median)", file=sys.stderr)
     if not args.quiet:
         info = learned.extra["learned"]
         widths = ", ".join(f"{c.name} {c.extra['width_px']:.1f}" for c in learned.colors if "width_px" in c.extra)
