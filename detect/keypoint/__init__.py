@@ -111,7 +111,7 @@ def train_detector(out: str | os.PathLike, *, experiment: Experiment | None = No
                    batch: int = 16, crop: int = 160, crops_per_frame: int = 8, threads: int | None = None,
                    loader_workers: int = 1, device: str | None = None,
                    evaluate: Callable[[Any], Mapping[str, Any]] | None = None,
-                   command: str | None = None, quiet: bool = False) -> Any:
+                   command: str | None = None, labels: str | None = None, quiet: bool = False) -> Any:
     """Render frames, train (or fine-tune on hand-corrected real frames) and write a model file; see
     `detect.keypoint.train.train_detector`.
     """
@@ -120,7 +120,7 @@ def train_detector(out: str | os.PathLike, *, experiment: Experiment | None = No
         init=init, resume=resume, cache=cache, workers=workers, lr=lr, batch=batch, crop=crop,
         crops_per_frame=crops_per_frame, threads=threads, loader_workers=loader_workers, device=device,
         evaluate=evaluate,
-        command=command, quiet=quiet)
+        command=command, labels=labels, quiet=quiet)
 
 
 def export_torchscript(model: str | os.PathLike | Any | None, path: str | os.PathLike, *,

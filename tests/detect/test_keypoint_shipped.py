@@ -203,3 +203,25 @@ def test_bad_arguments(heldout):
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA GPU"):
             resolve_device("cuda")
+
+
+def test_a_learned_palettes_reference_frame_maps_the_ends(heldout):
+    """With a palette whose `geometry.bias_px` holds the reference rods' frame (linear, shift), a model trained
+    on image-frame labels reports its ends in that frame (not the colour detector's end offset); a model tuned
+    on hand rods as marked (`training["labels"] == "reference"`) is left alone."""
+    import copy
+
+    exp, frames, dets = heldout
+    lin = [[1.002, -0.0003], [0.0003, 1.002]]
+    extra = {"geometry": {"bias_px": {"linear": lin, "shift": [0.9, -0.4], "end": 5.0, "tips": False}}}
+    pal = Palette(exp.palette.colors, extra=extra)
+    image = frames[0].image
+    mapped = detect_frames_keypoint([image], palette=pal, device="cpu")[0]
+    for a, b in (("x1", "y1"), ("x2", "y2")):
+        q = np.column_stack([dets[0][a], dets[0][b]]).astype(np.float64)
+        np.testing.assert_allclose(np.column_stack([mapped[a], mapped[b]]), q @ np.array(lin).T + [0.9, -0.4],
+                                   atol=1e-3)
+    tuned = copy.copy(load_model())
+    tuned.training = {**tuned.training, "real_frames": 10, "labels": "reference"}
+    same = detect_frames_keypoint([image], palette=pal, model=tuned, device="cpu")[0]
+    np.testing.assert_array_equal(same["x1"], dets[0]["x1"])
