@@ -75,6 +75,17 @@ def test_corrected_detections_are_kept_unless_force(frame_dir, tmp_path):
     assert store.group_attrs(out, "detections/cam1").get("corrected") is not True
 
 
+def test_a_palette_with_a_bad_learned_offset_is_refused_before_detecting(frame_dir, tmp_path, capsys):
+    pal = tmp_path / "bad.json"
+    extra = {"geometry": {"bias_px": {"linear": [[2.0, 0.0], [0.0, 1.0]]}}}
+    Palette(mixture().palette.colors, extra=extra).save(pal)
+    out = tmp_path / "exp.h5"
+    assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(out), "--palette", str(pal), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(pal) in err[0] and "linear" in err[0]
+    assert not out.exists()
+
+
 def test_detect_frames_validates(frame_dir):
     with pytest.raises(ValueError, match="workers"):
         detect_frames(frame_dir, palette=mixture().palette, workers=0)

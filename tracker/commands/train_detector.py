@@ -199,9 +199,13 @@ def _to_image_frame(real: list, palette_path: str) -> list:
 
     from detect.color import reference_frame
     from tracker.commands._common import existing_file
-    from tracker.config import load_palette
+    from tracker.config import ConfigError, load_palette
 
-    linear, shift, _ = reference_frame(load_palette(existing_file(palette_path, "palette")))
+    try:
+        linear, shift, _ = reference_frame(load_palette(existing_file(palette_path, "palette")))
+    except ConfigError as exc:
+        msg = str(exc)
+        raise ConfigError(msg if msg.startswith(str(palette_path)) else f"{palette_path}: {msg}") from None
     inv = np.linalg.inv(linear)
     return [dataclasses.replace(f, p1=(f.p1 - shift) @ inv.T, p2=(f.p2 - shift) @ inv.T) for f in real]
 
