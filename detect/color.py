@@ -250,9 +250,8 @@ class ColorDetector:
             w = c.extra.get("width_px")
             if w is not None:
                 self._learned_width[i + 1] = float(_positive(w, f"palette: colour '{c.name}': width_px"))
-        bias = geometry.get("bias_px", {}) or {}
-        self._linear, self._shift, self._end_bias = reference_frame(palette)
-        if bias.get("tips", False) != (self.aspect is not None):
+        self._linear, self._shift, self._end_bias, tips = reference_frame(palette)
+        if tips != (self.aspect is not None):
             # the end offset was measured on ends of the other kind (silhouette ends against tips, or the
             # reverse): it holds the tips' own correction, which `aspect` applies or leaves out here
             self._end_bias = 0.0
@@ -704,10 +703,11 @@ def _length_prior(ln: np.ndarray, room: np.ndarray, lengths: np.ndarray) -> np.n
     return np.minimum(0.5 * (steps[first] + steps[last]), room)
 
 
-def reference_frame(palette: Palette) -> tuple[np.ndarray, np.ndarray, float]:
+def reference_frame(palette: Palette) -> tuple[np.ndarray, np.ndarray, float, bool]:
     """A palette's learned offset between detected and reference rods (``geometry.bias_px``, learned by
-    `detect.palette_learn.learn_palette`): the reference rods' frame p -> linear @ p + shift, and the end
-    offset along the rods (px, > 0 lengthens). The identity, (0, 0) and 0 without one.
+    `detect.palette_learn.learn_palette`): the reference rods' frame p -> linear @ p + shift, the end
+    offset along the rods (px, > 0 lengthens) and whether it was learned on the capsules' tips. The
+    identity, (0, 0), 0 and False without one.
 
     Raises
     ------
@@ -726,9 +726,10 @@ def reference_frame(palette: Palette) -> tuple[np.ndarray, np.ndarray, float]:
         raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy] and end (px)")
     if linear.shape != (2, 2) or not np.all(np.isfinite(linear)) or np.max(np.abs(linear - np.eye(2))) > 0.05:
         raise ConfigError("palette: geometry.bias_px.linear must be a 2 x 2 matrix within 0.05 of the identity")
-    if not isinstance(bias.get("tips", False), bool):
+    tips = bias.get("tips", False)
+    if not isinstance(tips, bool):
         raise ConfigError("palette: geometry.bias_px.tips must be true or false")
-    return linear, shift, end
+    return linear, shift, end, tips
 
 
 def _tips(q1: np.ndarray, q2: np.ndarray, width: np.ndarray, aspect: np.ndarray, refined: np.ndarray):

@@ -26,6 +26,19 @@ def existing_file(path: str, what: str) -> Path:
     return p
 
 
+def palette_frame(palette, path: str):
+    """A palette's learned frame of the reference rods (`detect.color.reference_frame`: linear, shift, end,
+    tips), its fields checked before any frame is read; a ConfigError names the palette's file `path`.
+    """
+    from detect.color import reference_frame
+    from tracker.config import ConfigError
+
+    try:
+        return reference_frame(palette)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
 def add_max_speed(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     """The ``--max-speed`` option of ``rodtrack track`` and ``rodtrack process`` (read it with `max_speed`)."""
     parser.add_argument("--max-speed", type=float, default=MAX_SPEED,

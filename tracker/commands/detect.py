@@ -6,7 +6,7 @@ import argparse
 import importlib.util
 import sys
 
-from tracker.commands._common import existing_file, frame_range
+from tracker.commands._common import existing_file, frame_range, palette_frame
 
 HELP = "detect rods in one camera's frames (a folder of images or a video)"
 DESCRIPTION = """\
@@ -52,13 +52,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     palette = load_palette(existing_file(args.palette, "palette")) if args.palette else None
     if palette is not None:
-        from detect.color import reference_frame
-        from tracker.config import ConfigError
-
-        try:
-            reference_frame(palette)  # the learned offset's fields, before any frame is read
-        except ConfigError as exc:
-            raise ConfigError(f"{args.palette}: {exc}") from None
+        palette_frame(palette, args.palette)
     experiment = load_experiment(existing_file(args.experiment, "experiment")) if args.experiment else None
     if experiment is not None and Path(args.out).exists():
         raise ValueError(f"--experiment: {args.out} exists already and has its experiment (/config)")

@@ -190,9 +190,8 @@ def run(args: argparse.Namespace) -> int:
     learned.extra["learned"]["frame_numbers"] = numbers
     learned.save(args.out)
     offsets = learned.extra["learned"].get("end_offset_by_frame") or []
-    known = [v for v in offsets if v is not None]
-    if len(known) >= 2:
-        mid = float(np.median(known))
+    if sum(v is not None for v in offsets) >= 2:
+        mid = learned.extra["geometry"]["bias_px"]["end"]  # the median of the frames' offsets
         for n, v in zip(numbers, offsets, strict=True):
             if v is not None and abs(v - mid) > ODD_FRAME_PX:
                 print(f"rodtrack palette learn: frame {n}: its rods are marked {abs(v):.2f} px "

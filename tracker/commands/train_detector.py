@@ -191,21 +191,16 @@ def _real_frames(args: argparse.Namespace, classes: list[str]) -> list:
 
 def _to_image_frame(real: list, palette_path: str) -> list:
     """The labels of hand-corrected frames mapped from the reference rods' frame of a learned palette
-    (`detect.color.reference_frame`: p_ref = L p + shift) back to the image's.
+    (`tracker.commands._common.palette_frame`: p_ref = L p + shift) back to the image's.
     """
     import dataclasses
 
     import numpy as np
 
-    from detect.color import reference_frame
-    from tracker.commands._common import existing_file
-    from tracker.config import ConfigError, load_palette
+    from tracker.commands._common import existing_file, palette_frame
+    from tracker.config import load_palette
 
-    try:
-        linear, shift, _ = reference_frame(load_palette(existing_file(palette_path, "palette")))
-    except ConfigError as exc:
-        msg = str(exc)
-        raise ConfigError(msg if msg.startswith(str(palette_path)) else f"{palette_path}: {msg}") from None
+    linear, shift, _, _ = palette_frame(load_palette(existing_file(palette_path, "palette")), palette_path)
     inv = np.linalg.inv(linear)
     return [dataclasses.replace(f, p1=(f.p1 - shift) @ inv.T, p2=(f.p2 - shift) @ inv.T) for f in real]
 
