@@ -29,7 +29,7 @@ import functools
 import json
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -175,7 +175,8 @@ class ColorDetector:
         then moved from the silhouette's end to the projected tip of the capsule (the ends of
         ``/truth/detections``). Default: the silhouette's ends, as a person marks them. A palette's
         learned end offset (``geometry.bias_px``) applies only to ends of the kind it was learned on
-        (``tips``: learned with `aspect`, `learn_palette`'s own option).
+        (``tips``: learned with `aspect`, `learn_palette`'s own option); ends stopped at an object take
+        the palette's ``end_stopped`` where it has one, with either kind.
     hidden : float
         An end that stops at an occluder moves this share (0–1) of the occluder's run along the axis
         into it (0.5: the middle; 0: ends stay where the rod disappears).
@@ -250,11 +251,14 @@ class ColorDetector:
             w = c.extra.get("width_px")
             if w is not None:
                 self._learned_width[i + 1] = float(_positive(w, f"palette: colour '{c.name}': width_px"))
-        self._linear, self._shift, self._end_bias, tips = reference_frame(palette)
-        if tips != (self.aspect is not None):
+        ref = reference_frame(palette)
+        self._linear, self._shift, self._end_bias = ref.linear, ref.shift, ref.end
+        if ref.tips != (self.aspect is not None):
             # the end offset was measured on ends of the other kind (silhouette ends against tips, or the
-            # reverse): it holds the tips' own correction, which `aspect` applies or leaves out here
+            # reverse): it holds the tips' own correction, which `aspect` applies or leaves out here (ends
+            # stopped at an object are no tips either way: their own offset stays, where one was learned)
             self._end_bias = 0.0
+        self._stopped_bias = self._end_bias if ref.end_stopped is None else ref.end_stopped
 
     # ---- parameters ------------------------------------------------------------------------------------
     def params(self) -> dict[str, Any]:
@@ -364,6 +368,13 @@ class ColorDetector:
 
     def __call__(self, image: np.ndarray) -> Table:
         """Detect the rods of one frame; see `detect_rods`."""
+        return self._detect(image)[0]
+
+    def _detect(self, image: np.ndarray) -> tuple[Table, np.ndarray]:
+        """The rods of one frame, and for each row whether its ends (x1, y1 and x2, y2) stopped at an object:
+        (N, 2) bool, the ends neither refined as free against the wall nor carried under an occluder or
+        across their own class (their own learned offset, `reference_frame`'s ``end_stopped``).
+        """
         image = check_image(image)
         labels, wall = self.classify(image)
         # components of the tracked classes (untracked ones, black rods, occlude: `_join` bridges them)
@@ -418,8 +429,10 @@ class ColorDetector:
         width = out[:, 4]
         coverage = out[:, 5]
         occluded = out[:, 6]
+        flags = out[:, 7].astype(np.int64)
+        stopped = np.column_stack([(flags & 2) == 0, (flags & 4) == 0])
         if self.aspect is not None and len(out):
-            q1, q2, tip_shift = _tips(q1, q2, width, self.aspect[lab], out[:, 7].astype(np.int64))
+            q1, q2, tip_shift = _tips(q1, q2, width, self.aspect[lab], flags)
         if self.hidden > 0 and len(out):
             limit = np.full(len(out), np.inf)
             if self.aspect is not None:
@@ -433,7 +446,6 @@ class ColorDetector:
                 limit = np.where(a > 0, k * span, np.inf)
             if max_len is not None:
                 limit = np.minimum(limit, 1.12 * max_len)
-            flags = out[:, 7].astype(np.int64)
             lengths = None
             if self.aspect is None:
                 # no aspect ratios: the lengths of the frame's rods with two free ends are the distribution
@@ -447,19 +459,26 @@ class ColorDetector:
                 # only rods long enough to be reported already (a sliver beside a rod of its colour stays one)
                 ln0 = np.linalg.norm(q2 - q1, axis=1)
                 top = np.where((ln0 >= self.min_length) & (ln0 >= 1.5 * width), top, 0.0)
+                o1, o2 = q1, q2
                 q1, q2 = _own_run(q1, q2, flags, labels, lab, width, top)
+                stopped &= np.column_stack([np.all(q1 == o1, axis=1), np.all(q2 == o2, axis=1)])
+            c1, c2 = q1, q2
             q1, q2 = _extend_hidden(q1, q2, flags, labels, lab, width, limit, self.hidden, lengths=lengths,
                                     dark=(image, wall) if DARK > 0 else None)
+            stopped &= np.column_stack([np.all(q1 == c1, axis=1), np.all(q2 == c2, axis=1)])
             if self.aspect is not None:
                 q1, q2 = _retip(q1, q2, width, self.aspect[lab], flags, tip_shift)
-        if len(out) and (self._end_bias != 0.0 or np.any(self._shift != 0.0) or np.any(self._linear != np.eye(2))):
-            # the reference rods' convention: their frame (a similarity, or a shift), then their ends
+        if len(out) and (self._end_bias != 0.0 or self._stopped_bias != 0.0 or np.any(self._shift != 0.0)
+                         or np.any(self._linear != np.eye(2))):
+            # the reference rods' convention: their frame (a similarity, or a shift), then their ends (those
+            # stopped at an object by their own offset)
             q1 = q1 @ self._linear.T + self._shift
             q2 = q2 @ self._linear.T + self._shift
             d = q2 - q1
-            ln = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-            q1 = q1 - self._end_bias * d / ln
-            q2 = q2 + self._end_bias * d / ln
+            d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+            e = np.where(stopped, self._stopped_bias, self._end_bias)
+            q1 = q1 - e[:, :1] * d
+            q2 = q2 + e[:, 1:] * d
         length = np.linalg.norm(q2 - q1, axis=1)
         ratio = np.log(np.maximum(width, 0.1) / np.maximum(w_exp, 0.1))
         support = np.clip(coverage + 0.5 * occluded, 0.0, 1.0)
@@ -481,9 +500,11 @@ class ColorDetector:
             "x2": q2[ok, 0].astype(np.float32), "y2": q2[ok, 1].astype(np.float32),
             "width": reported.astype(np.float32), "score": score[ok].astype(np.float32),
         })
+        stopped = stopped[ok]
         if self.expected is not None:
-            res = _best_per_color(res, self.expected)
-        return res
+            res, keep = _best_per_color(res, self.expected)
+            stopped = stopped[keep]
+        return res, stopped
 
 
 def _ridge_width(mask: np.ndarray, pct: float) -> float | None:
@@ -703,11 +724,22 @@ def _length_prior(ln: np.ndarray, room: np.ndarray, lengths: np.ndarray) -> np.n
     return np.minimum(0.5 * (steps[first] + steps[last]), room)
 
 
-def reference_frame(palette: Palette) -> tuple[np.ndarray, np.ndarray, float, bool]:
+class ReferenceFrame(NamedTuple):
+    """A palette's learned offset between detected and reference rods (`reference_frame`)."""
+
+    linear: np.ndarray  # (2, 2): p -> linear @ p + shift
+    shift: np.ndarray  # (2,) px
+    end: float  # px along the rod, > 0 lengthens: free ends and ends carried under an object
+    tips: bool  # `end` was learned on the capsules' tips (`ColorDetector(aspect=)`)
+    end_stopped: float | None  # px, the same for ends stopped at an object (None: not learned, `end` holds)
+
+
+def reference_frame(palette: Palette) -> ReferenceFrame:
     """A palette's learned offset between detected and reference rods (``geometry.bias_px``, learned by
     `detect.palette_learn.learn_palette`): the reference rods' frame p -> linear @ p + shift, the end
-    offset along the rods (px, > 0 lengthens) and whether it was learned on the capsules' tips. The
-    identity, (0, 0), 0 and False without one.
+    offsets along the rods (px, > 0 lengthens) of free or carried ends and of ends stopped at an object
+    (None in palettes learned before it), and whether the first was learned on the capsules' tips. The
+    identity, (0, 0), 0, False and None without one.
 
     Raises
     ------
@@ -719,17 +751,19 @@ def reference_frame(palette: Palette) -> tuple[np.ndarray, np.ndarray, float, bo
     try:
         shift = np.asarray(bias.get("shift", (0.0, 0.0)), dtype=np.float64)
         end = float(bias.get("end", 0.0))
+        stopped = None if bias.get("end_stopped") is None else float(bias["end_stopped"])
         linear = np.asarray(bias.get("linear", np.eye(2)), dtype=np.float64)
     except (TypeError, ValueError):
-        raise ConfigError("palette: geometry.bias_px: shift, end and linear must be numbers") from None
-    if shift.shape != (2,) or not np.all(np.isfinite(shift)) or not math.isfinite(end):
-        raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy] and end (px)")
+        raise ConfigError("palette: geometry.bias_px: shift, end, end_stopped and linear must be numbers") from None
+    if shift.shape != (2,) or not np.all(np.isfinite(shift)) or not math.isfinite(end) or not (
+            stopped is None or math.isfinite(stopped)):
+        raise ConfigError("palette: geometry.bias_px must hold shift [dx, dy], end and end_stopped (px)")
     if linear.shape != (2, 2) or not np.all(np.isfinite(linear)) or np.max(np.abs(linear - np.eye(2))) > 0.05:
         raise ConfigError("palette: geometry.bias_px.linear must be a 2 x 2 matrix within 0.05 of the identity")
     tips = bias.get("tips", False)
     if not isinstance(tips, bool):
         raise ConfigError("palette: geometry.bias_px.tips must be true or false")
-    return linear, shift, end, tips
+    return ReferenceFrame(linear, shift, end, tips, stopped)
 
 
 def _tips(q1: np.ndarray, q2: np.ndarray, width: np.ndarray, aspect: np.ndarray, refined: np.ndarray):
@@ -791,12 +825,13 @@ def _inside(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return (np.sum(cross, axis=1) % 2) == 1
 
 
-def _best_per_color(t: Table, n: int) -> Table:
+def _best_per_color(t: Table, n: int) -> tuple[Table, np.ndarray]:
+    """The `n` best-scored rows of each colour, and the mask of those rows."""
     keep = np.zeros(len(t), bool)
     for c in np.unique(t["color"]):
         rows = np.nonzero(t["color"] == c)[0]
         keep[rows[np.argsort(-t["score"][rows], kind="stable")[:n]]] = True
-    return t.select(keep)
+    return t.select(keep), keep
 
 
 def _cut_long(p1, p2, lab, npix, wrms, max_length):

@@ -16,7 +16,8 @@ Fields written (docs/detection.md):
   ``priors`` (per colour and background, the share of the frame), ``max_mahalanobis`` (the outlier
   distance of the classifier that detects best on the learning frames, of `MAHALANOBIS`);
 - palette ``extra["geometry"]``: ``max_length_px``, ``roi`` (polygon, px), ``bias_px`` {shift [dx, dy],
-  linear (2 x 2: the reference rods' frame is linear @ p + shift), end, tips (learned on the capsules' tips,
+  linear (2 x 2: the reference rods' frame is linear @ p + shift), end (px along the rods: free and carried
+  ends), end_stopped (the same for ends stopped at an object), tips (end learned on the capsules' tips,
   `aspect`, or on the silhouette's ends)};
 - palette ``extra["learned"]``: frames, number of rods, and the detection metrics on the learning frames.
 """
@@ -46,6 +47,9 @@ MAHALANOBIS = (4.5, 6.0, 8.0, 11.0)
 SIMILARITY_RODS = 100
 #: Largest scale change or rotation (1 %, 0.01 rad) of that similarity; a larger one is a shift alone.
 MAX_SIMILARITY = 0.01
+#: Fewest matched ends stopped at an object for their own end offset (``bias_px.end_stopped``); with fewer
+#: they take the free ends' offset.
+STOPPED_ENDS = 30
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -234,13 +238,14 @@ def _measure(det, frames: Sequence[np.ndarray], rods: Sequence[Table], tracked: 
     """Detect the learning frames and match the rods (visible >= 0.5) of each tracked colour.
 
     Returns per colour the matched detections' widths; the matches, (M, 4, 2): the rod's ends and the
-    detection's, in the same order; each match's frame index; and (hits, rods, detections).
+    detection's, in the same order; each match's frame index; whether the detection's ends (in that order)
+    stopped at an object, (M, 2) bool (`ColorDetector._detect`); and (hits, rods, detections).
     """
     widths: list[list[float]] = [[] for _ in range(len(det.palette))]
-    pairs, frame_of = [], []
+    pairs, frame_of, stopped = [], [], []
     n_truth = n_hit = n_det = 0
     for fi, (img, t) in enumerate(zip(frames, rods, strict=True)):
-        found = det(img)
+        found, ends = det._detect(img)
         c = np.asarray(t["color"]).astype(np.int64)
         tp1 = np.column_stack([t["x1"], t["y1"]]).astype(np.float64)
         tp2 = np.column_stack([t["x2"], t["y2"]]).astype(np.float64)
@@ -256,30 +261,37 @@ def _measure(det, frames: Sequence[np.ndarray], rods: Sequence[Table], tracked: 
             n_hit += len(ia)
             for a, b in zip(ia, ib, strict=True):
                 t1, t2, b1, b2 = tp1[tr[a]], tp2[tr[a]], d1[b], d2[b]
+                s1, s2 = ends[dr[b]]
                 same = np.linalg.norm(t1 - b1) + np.linalg.norm(t2 - b2)
                 if same > np.linalg.norm(t1 - b2) + np.linalg.norm(t2 - b1):
-                    b1, b2 = b2, b1
+                    b1, b2, s1, s2 = b2, b1, s2, s1
                 if np.linalg.norm(t2 - t1) < 1e-6:
                     continue
                 widths[k].append(float(found["width"][dr[b]]))
                 pairs.append((t1, t2, b1, b2))
                 frame_of.append(fi)
-    return widths, np.array(pairs).reshape(-1, 4, 2), np.array(frame_of, np.int64), (n_hit, n_truth, n_det)
+                stopped.append((s1, s2))
+    return (widths, np.array(pairs).reshape(-1, 4, 2), np.array(frame_of, np.int64),
+            np.array(stopped, bool).reshape(-1, 2), (n_hit, n_truth, n_det))
 
 
-def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray) -> dict[str, Any] | None:
+def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray,
+               stopped: np.ndarray | None = None) -> dict[str, Any] | None:
     """The offset between detected and reference rods (an annotation convention): a similarity
     p -> L p + shift (L a scale and a rotation, ``linear``) fitted by least squares to the rods' centres
     across the rods (their normal components; along a rod the ends decide), or a shift alone with fewer than
     `SIMILARITY_RODS` rods, where the rods do not determine the similarity, or where it would change the
     scale or turn by more than `MAX_SIMILARITY`; then the end offset along the rods after it, the median over
     the frames of each frame's median (> 0 lengthens; the rods of one frame may be marked to another
-    convention).
+    convention), of the free and carried ends (``end``) and of those stopped at an object (``end_stopped``,
+    with `STOPPED_ENDS` of them or more: the detector leaves such an end at its class's last pixels, and a
+    person marks where the rod meets the object or goes under it).
 
     pairs : (M, 4, 2) reference ends and detected ends (as `_measure` gives them); frame_of : (M,) frame index;
-    centre : (2,) the image centre, px (the fit's origin). Returns {shift, linear, end, end_by_frame (frame
-    index -> that frame's median, frames with 10 ends or more)} or None when the rods' directions do not
-    determine it (fewer than 20 rods, or nearly all parallel).
+    centre : (2,) the image centre, px (the fit's origin); stopped : (M, 2) bool, the detected ends stopped
+    at an object (None: no end is). Returns {shift, linear, end, end_stopped (only when measured),
+    end_by_frame (frame index -> that frame's median of the free and carried ends, frames with 10 or more)}
+    or None when the rods' directions do not determine it (fewer than 20 rods, or nearly all parallel).
     """
     if len(pairs) < 20:
         return None
@@ -312,11 +324,22 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray) -
     m2 = b2 @ lin.T + shift
     ends = np.concatenate([np.sum((m1 - t1) * u, axis=1), np.sum((t2 - m2) * u, axis=1)])
     fr = np.concatenate([frame_of, frame_of])
-    by_frame = {int(f): float(np.median(ends[fr == f])) for f in np.unique(fr) if np.sum(fr == f) >= 10}
-    end = float(np.median(list(by_frame.values()))) if by_frame else float(np.median(ends))
-    return {"shift": [round(float(v), 3) for v in shift],
-            "linear": [[round(float(v), 6) for v in row] for row in lin],
-            "end": round(end, 3), "end_by_frame": {f: round(v, 3) for f, v in by_frame.items()}}
+    stop = np.zeros(len(ends), bool) if stopped is None else np.concatenate([stopped[:, 0], stopped[:, 1]])
+    end, by_frame = _frames_median(ends[~stop], fr[~stop])
+    out = {"shift": [round(float(v), 3) for v in shift],
+           "linear": [[round(float(v), 6) for v in row] for row in lin],
+           "end": round(end, 3), "end_by_frame": {f: round(v, 3) for f, v in by_frame.items()}}
+    if stop.sum() >= STOPPED_ENDS:
+        out["end_stopped"] = round(_frames_median(ends[stop], fr[stop])[0], 3)
+    return out
+
+
+def _frames_median(values: np.ndarray, frame: np.ndarray) -> tuple[float, dict[int, float]]:
+    """The median over the frames of each frame's median (frames with 10 values or more; all values pooled
+    when no frame has that many), and those medians.
+    """
+    by_frame = {int(f): float(np.median(values[frame == f])) for f in np.unique(frame) if np.sum(frame == f) >= 10}
+    return (float(np.median(list(by_frame.values()))) if by_frame else float(np.median(values))), by_frame
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -458,14 +481,14 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     scores = []
     for mm in MAHALANOBIS:
         hits, need, found_n = _measure(ColorDetector(draft, roi=[], max_mahalanobis=mm, aspect=aspect), frames, rods,
-                                       palette.tracked)[3]
+                                       palette.tracked)[-1]
         scores.append((2 * hits / max(found_n + need, 1), need))
     pal_extra["background"]["max_mahalanobis"] = pick_distance(MAHALANOBIS, [f for f, _ in scores], scores[0][1])
     draft = Palette(tuple(colors), extra=pal_extra)
     # a detection pass on the learning frames measures the widths (width_px is the expected band width of
     # the fit: measured on the band widths, not the reported ones)
-    widths, _, _, _ = _measure(
-        ColorDetector(draft, roi=[], width_profiles=False, aspect=aspect), frames, rods, palette.tracked)
+    widths = _measure(
+        ColorDetector(draft, roi=[], width_profiles=False, aspect=aspect), frames, rods, palette.tracked)[0]
     out_colors = []
     for k, col in enumerate(colors):
         extra = dict(col.extra)
@@ -484,11 +507,11 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
     # the offsets (and the recall on the learning frames) from a second pass with the learned widths and
     # longest rod: the ends of the detector that will use the palette (the widths move them)
     pal_extra["geometry"] = dict(geometry)
-    _, pairs, frame_of, (n_hit, n_truth, n_det) = _measure(
+    _, pairs, frame_of, stopped, (n_hit, n_truth, n_det) = _measure(
         ColorDetector(Palette(tuple(out_colors), extra=pal_extra), roi=[], aspect=aspect), frames, rods,
         palette.tracked)
     h, w = frames[0].shape[:2]
-    bias = fit_offset(pairs, frame_of, centre=np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
+    bias = fit_offset(pairs, frame_of, centre=np.array([(w - 1) / 2.0, (h - 1) / 2.0]), stopped=stopped)
     end_by_frame = {}
     if bias is not None:
         end_by_frame = bias.pop("end_by_frame")

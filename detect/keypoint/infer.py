@@ -245,7 +245,8 @@ def detect_frames_keypoint(images: Iterable[np.ndarray], *, palette: Palette,
     if km.training.get("labels", "reference" if km.training.get("real_frames") else "image") == "image":
         from detect.color import reference_frame
 
-        linear, shift, _, _ = reference_frame(palette)
+        ref = reference_frame(palette)
+        linear, shift = ref.linear, ref.shift
         if np.any(linear != np.eye(2)) or np.any(shift != 0.0):
             frame_map = (linear, shift)
     pending: list[tuple[int, np.ndarray]] = []

@@ -46,6 +46,9 @@ def test_learned_palette_on_real_frames(tmp_path, capsys):
     assert "frame 500" in err and "shorter" in err and "frame 501" not in err
     # the hand rods' frame: 0.22 % larger than the image
     assert 1.001 < palette.extra["geometry"]["bias_px"]["linear"][0][0] < 1.0035
+    # where a rod meets another object the detector stops at its colour's last pixels and the hand rods go
+    # on 0.7 px (the free ends: -0.08 px)
+    assert 0.4 < palette.extra["geometry"]["bias_px"]["end_stopped"] < 1.0
     assert len(palette.tracked) == 8  # black rods are tracked in these frames
     det = ColorDetector(palette)
     src = FrameSource(REAL / "gp3", frame_range=(503, 520))
@@ -55,7 +58,8 @@ def test_learned_palette_on_real_frames(tmp_path, capsys):
         found.append(Table({"frame": np.full(len(t), n, np.int32), **t.columns}))
     m = detection_metrics(_hand_rods(palette, set(src.numbers)), Table.concat(found))
     assert m.n_truth == 17 * 200
-    # measured: recall 0.849, precision 0.857, median 1.53 px (the issue asks for 0.95, 0.95, 1.5 px; 0.843 /
+    # measured: recall 0.851, precision 0.859, median 1.48 px (the issue asks for 0.95, 0.95, 1.5 px; 0.849 /
+    # 0.857 / 1.53 px before the ends stopped at an object had their own end offset; 0.843 /
     # 0.852 / 1.64 px before the palette's offset was a similarity (the hand rods are 0.2 % larger about the
     # image centre), 0.844 / 0.850 / 1.71 px before its end offset was the median of its frames' and measured
     # with the learned widths, docs/detection.md "Palette learning"; 0.843 /
@@ -66,6 +70,6 @@ def test_learned_palette_on_real_frames(tmp_path, capsys):
     # rod's colour, 0.819 / 0.817 / 1.66 px before hidden ends went on across dark seams with the length prior
     # (the rods it adds are matched 3-4 px off), 0.80 / 0.80 before components up to 5 rod lengths were
     # decomposed and joins needed only 15 % cover
-    assert m.recall >= 0.846
-    assert m.precision >= 0.852
-    assert m.err_median <= 1.58
+    assert m.recall >= 0.848
+    assert m.precision >= 0.855
+    assert m.err_median <= 1.5

@@ -118,11 +118,14 @@ def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_p
     assert learned.extra["geometry"]["bias_px"]["tips"] is False
     # for `rodtrack detect --tips`: the mixture preset's aspect ratios (the CSV's ends are the rendered tips)
     tips = tmp_path / "tips.json"
+    capsys.readouterr()
     assert main(["palette", "learn", str(frame_dir), "--csv", str(path), "--palette", str(pal_json),
-                 "--frames-range", "0:1", "--tips", "--out", str(tips), "--quiet"]) == 0
+                 "--frames-range", "0:1", "--tips", "--out", str(tips)]) == 0
     bias = load_palette(tips).extra["geometry"]["bias_px"]
     # measured on this frame: end offsets -0.27 px (silhouette ends) and +0.32 px (tips)
     assert bias["tips"] is True and abs(bias["end"]) < 0.6
+    # the summary line gives the end offsets, of the ends stopped at an object too
+    assert f"{bias['end']:+.2f}, {bias['end_stopped']:+.2f} where a rod stops" in capsys.readouterr().out
     # the aspect ratios from an experiment JSON: the same as the preset's
     exp_json = tmp_path / "mixture.json"
     exp.save(exp_json)

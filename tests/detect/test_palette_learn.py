@@ -6,7 +6,15 @@ from detect_data import render_mixture, stack
 
 from detect._colormodel import ColorModel, Gaussians
 from detect.color import ColorDetector
-from detect.palette_learn import MAHALANOBIS, SIMILARITY_RODS, fit_gmm, fit_offset, learn_palette, pick_distance
+from detect.palette_learn import (
+    MAHALANOBIS,
+    SIMILARITY_RODS,
+    STOPPED_ENDS,
+    fit_gmm,
+    fit_offset,
+    learn_palette,
+    pick_distance,
+)
 from detect.stage import aspect_ratios
 from tracker.config import ConfigError, Palette, load_palette, mixture
 from tracker.evaluate import detection_metrics
@@ -49,15 +57,19 @@ def test_learned_palette_detects_as_well_as_the_hand_palette(learned, six_frames
 
 def test_the_end_offset_applies_to_the_ends_it_was_learned_on(learned, mixture_frames):
     """`bias_px.end` moves both ends along the rod only when the detector reports ends of the kind it was
-    learned on (tips with `aspect`, silhouette ends without)."""
+    learned on (tips with `aspect`, silhouette ends without); `end_stopped`, where learned, moves the ends
+    stopped at an object instead, with either kind."""
     exp = mixture()
     bias = learned.extra["geometry"]["bias_px"]
-    # learned with `aspect`: the tips found are where the rendered tips are, to a fraction of a pixel
-    assert bias["tips"] is True and abs(bias["end"]) < 0.4
+    # learned with `aspect`: the tips found are where the rendered tips are, to a fraction of a pixel; the
+    # ends stopped at an object run 0.87 px long (0.76 on the six held-out frames)
+    assert bias["tips"] is True and abs(bias["end"]) < 0.4 and -1.4 < bias["end_stopped"] < -0.3
 
-    def with_bias(end, tips):
+    def with_bias(end, tips, stopped=None):
+        b = {k: v for k, v in bias.items() if k != "end_stopped"}   # a palette learned before end_stopped
+        b.update(end=end, tips=tips, **({} if stopped is None else {"end_stopped": stopped}))
         extra = dict(learned.extra)
-        extra["geometry"] = {**extra["geometry"], "bias_px": {**bias, "end": end, "tips": tips}}
+        extra["geometry"] = {**extra["geometry"], "bias_px": b}
         return Palette(learned.colors, extra=extra)
 
     image = mixture_frames[0][0]
@@ -73,8 +85,15 @@ def test_the_end_offset_applies_to_the_ends_it_was_learned_on(learned, mixture_f
     longer = ColorDetector(with_bias(0.5, True), aspect=aspect)(image)
     ln = lambda t: np.hypot(t["x2"] - t["x1"], t["y2"] - t["y1"])  # noqa: E731
     np.testing.assert_allclose(ln(longer), ln(base) + 1.0, atol=1e-3)
+    # the ends stopped at an object by their own offset, whatever the kind of the others
+    for tips in (True, False):
+        moved, stopped = ColorDetector(with_bias(0.0, tips, stopped=0.5), aspect=aspect)._detect(image)
+        np.testing.assert_allclose(ln(moved), ln(base) + 0.5 * stopped.sum(axis=1), atol=1e-3)
+    assert 10 < stopped.any(axis=1).sum() < len(base) - 10
     with pytest.raises(ConfigError, match="tips"):
         ColorDetector(with_bias(0.0, "yes"))
+    with pytest.raises(ConfigError, match="end_stopped"):
+        ColorDetector(with_bias(0.0, True, stopped="far"))
     # the reference rods' frame: a similarity, then the end offset
     extra = dict(learned.extra)
     lin = [[1.01, -0.002], [0.002, 1.01]]
@@ -146,7 +165,20 @@ def test_fit_offset_recovers_a_similarity_and_the_end_offset():
     lin = np.array(got["linear"])
     assert abs(np.hypot(*lin[:, 0]) - 1.002) < 2e-4 and abs(np.arctan2(lin[1, 0], lin[0, 0]) - 3e-4) < 2e-4
     np.testing.assert_allclose(lin @ centre + got["shift"], centre + [0.9, 0.6], atol=0.05)
-    assert abs(got["end"] - 0.3) < 0.05
+    assert abs(got["end"] - 0.3) < 0.05 and "end_stopped" not in got
+    # a quarter of the ends stopped at an object, marked 1 px beyond the others: their own offset, and the
+    # others' offset as before
+    stopped = rng.random((len(pairs), 2)) < 0.25
+    moved = pairs.copy()
+    du = (moved[:, 1] - moved[:, 0]) / np.linalg.norm(moved[:, 1] - moved[:, 0], axis=1, keepdims=True)
+    moved[:, 0] -= np.where(stopped[:, :1], 1.0, 0.0) * du
+    moved[:, 1] += np.where(stopped[:, 1:], 1.0, 0.0) * du
+    got = fit_offset(moved, frames, centre=centre, stopped=stopped)
+    assert abs(got["end"] - 0.3) < 0.05 and abs(got["end_stopped"] - 1.3) < 0.08
+    # too few stopped ends to measure: none
+    few_stopped = np.zeros_like(stopped)
+    few_stopped[:STOPPED_ENDS - 1, 0] = True
+    assert "end_stopped" not in fit_offset(pairs, frames, centre=centre, stopped=few_stopped)
     # one frame marked to another convention (its ends 1.5 px longer) moves the median of the frames' medians
     # little (the pooled median by 0.3 px)
     f0 = frames == 0

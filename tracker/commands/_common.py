@@ -28,7 +28,7 @@ def existing_file(path: str, what: str) -> Path:
 
 def palette_frame(palette, path: str):
     """A palette's learned frame of the reference rods (`detect.color.reference_frame`: linear, shift, end,
-    tips), its fields checked before any frame is read; a ConfigError names the palette's file `path`.
+    tips, end_stopped), its fields checked before any frame is read; a ConfigError names the palette's file `path`.
     """
     from detect.color import reference_frame
     from tracker.config import ConfigError

@@ -201,6 +201,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         info = learned.extra["learned"]
         widths = ", ".join(f"{c.name} {c.extra['width_px']:.1f}" for c in learned.colors if "width_px" in c.extra)
+        bias = learned.extra["geometry"].get("bias_px")
+        ends = "" if bias is None else (
+            f"; the reference rods' ends beyond the detector's (px): {bias['end']:+.2f}"
+            + (f", {bias['end_stopped']:+.2f} where a rod stops at an object" if "end_stopped" in bias else ""))
         print(f"rodtrack palette learn: {args.out}: {len(numbers)} frames, {info['rods']} rods; recall on those "
-              f"frames {info['recall_on_learning_frames']}; widths (px): {widths}")
+              f"frames {info['recall_on_learning_frames']}; widths (px): {widths}{ends}")
     return 0

@@ -200,7 +200,8 @@ def _to_image_frame(real: list, palette_path: str) -> list:
     from tracker.commands._common import existing_file, palette_frame
     from tracker.config import load_palette
 
-    linear, shift, _, _ = palette_frame(load_palette(existing_file(palette_path, "palette")), palette_path)
+    ref = palette_frame(load_palette(existing_file(palette_path, "palette")), palette_path)
+    linear, shift = ref.linear, ref.shift
     inv = np.linalg.inv(linear)
     return [dataclasses.replace(f, p1=(f.p1 - shift) @ inv.T, p2=(f.p2 - shift) @ inv.T) for f in real]
 
