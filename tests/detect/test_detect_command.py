@@ -75,14 +75,16 @@ def test_corrected_detections_are_kept_unless_force(frame_dir, tmp_path):
     assert store.group_attrs(out, "detections/cam1").get("corrected") is not True
 
 
-def test_a_palette_with_a_bad_learned_offset_is_refused_before_detecting(frame_dir, tmp_path, capsys):
+@pytest.mark.parametrize("bias, word", [({"linear": [[2.0, 0.0], [0.0, 1.0]]}, "linear"),
+                                        ({"end_stopped": "far"}, "end_stopped"),
+                                        ({"end": 0.2, "end_stopped": float("nan")}, "end_stopped")])
+def test_a_palette_with_a_bad_learned_offset_is_refused_before_detecting(frame_dir, tmp_path, capsys, bias, word):
     pal = tmp_path / "bad.json"
-    extra = {"geometry": {"bias_px": {"linear": [[2.0, 0.0], [0.0, 1.0]]}}}
-    Palette(mixture().palette.colors, extra=extra).save(pal)
+    Palette(mixture().palette.colors, extra={"geometry": {"bias_px": bias}}).save(pal)
     out = tmp_path / "exp.h5"
     assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(out), "--palette", str(pal), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and str(pal) in err[0] and "linear" in err[0]
+    assert len(err) == 1 and str(pal) in err[0] and word in err[0]
     assert not out.exists()
 
 
