@@ -325,7 +325,8 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray,
     ends = np.concatenate([np.sum((m1 - t1) * u, axis=1), np.sum((t2 - m2) * u, axis=1)])
     fr = np.concatenate([frame_of, frame_of])
     stop = np.zeros(len(ends), bool) if stopped is None else np.concatenate([stopped[:, 0], stopped[:, 1]])
-    end, by_frame = _frames_median(ends[~stop], fr[~stop])
+    other = ~stop if (~stop).any() else np.ones(len(ends), bool)
+    end, by_frame = _frames_median(ends[other], fr[other])
     out = {"shift": [round(float(v), 3) for v in shift],
            "linear": [[round(float(v), 6) for v in row] for row in lin],
            "end": round(end, 3), "end_by_frame": {f: round(v, 3) for f, v in by_frame.items()}}

@@ -179,6 +179,9 @@ def test_fit_offset_recovers_a_similarity_and_the_end_offset():
     few_stopped = np.zeros_like(stopped)
     few_stopped[:STOPPED_ENDS - 1, 0] = True
     assert "end_stopped" not in fit_offset(pairs, frames, centre=centre, stopped=few_stopped)
+    # every end stopped: both offsets from them
+    got = fit_offset(pairs, frames, centre=centre, stopped=np.ones_like(stopped))
+    assert abs(got["end"] - 0.3) < 0.05 and got["end_stopped"] == got["end"]
     # one frame marked to another convention (its ends 1.5 px longer) moves the median of the frames' medians
     # little (the pooled median by 0.3 px)
     f0 = frames == 0
