@@ -47,9 +47,10 @@ MAHALANOBIS = (4.5, 6.0, 8.0, 11.0)
 SIMILARITY_RODS = 100
 #: Largest scale change or rotation (1 %, 0.01 rad) of that similarity; a larger one is a shift alone.
 MAX_SIMILARITY = 0.01
-#: Fewest matched ends stopped at an object for their own end offset (``bias_px.end_stopped``); with fewer
-#: they take the free ends' offset.
-STOPPED_ENDS = 30
+#: Fewest matched ends stopped at an object for their own end offset (``bias_px.end_stopped``): their offsets
+#: spread widely (quartiles about 2 px apart), and 100 put the median within about ±0.15 px (one rendered
+#: frame's 42 read +1.2 px where three frames' 143 read -0.9 px). With fewer every end takes ``end``.
+STOPPED_ENDS = 100
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -284,13 +285,14 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray,
     scale or turn by more than `MAX_SIMILARITY`; then the end offset along the rods after it, the median over
     the frames of each frame's median (> 0 lengthens; the rods of one frame may be marked to another
     convention), of the free and carried ends (``end``) and of those stopped at an object (``end_stopped``,
-    with `STOPPED_ENDS` of them or more: the detector leaves such an end at its class's last pixels, and a
-    person marks where the rod meets the object or goes under it).
+    with `STOPPED_ENDS` of them or more and some of the others; else ``end`` is of every end: the detector
+    leaves such an end at its class's last pixels, and a person marks where the rod meets the object or goes
+    under it).
 
     pairs : (M, 4, 2) reference ends and detected ends (as `_measure` gives them); frame_of : (M,) frame index;
     centre : (2,) the image centre, px (the fit's origin); stopped : (M, 2) bool, the detected ends stopped
     at an object (None: no end is). Returns {shift, linear, end, end_stopped (only when measured),
-    end_by_frame (frame index -> that frame's median of the free and carried ends, frames with 10 or more)}
+    end_by_frame (frame index -> that frame's median of the ends ``end`` is of, frames with 10 or more)}
     or None when the rods' directions do not determine it (fewer than 20 rods, or nearly all parallel).
     """
     if len(pairs) < 20:
@@ -325,12 +327,15 @@ def fit_offset(pairs: np.ndarray, frame_of: np.ndarray, *, centre: np.ndarray,
     ends = np.concatenate([np.sum((m1 - t1) * u, axis=1), np.sum((t2 - m2) * u, axis=1)])
     fr = np.concatenate([frame_of, frame_of])
     stop = np.zeros(len(ends), bool) if stopped is None else np.concatenate([stopped[:, 0], stopped[:, 1]])
-    other = ~stop if (~stop).any() else np.ones(len(ends), bool)
+    # the stopped ends have an offset of their own only when there are enough of them (else `end` moves
+    # them too, and is measured on them too)
+    own = stop.sum() >= STOPPED_ENDS and (~stop).any()
+    other = ~stop if own else np.ones(len(ends), bool)
     end, by_frame = _frames_median(ends[other], fr[other])
     out = {"shift": [round(float(v), 3) for v in shift],
            "linear": [[round(float(v), 6) for v in row] for row in lin],
            "end": round(end, 3), "end_by_frame": {f: round(v, 3) for f, v in by_frame.items()}}
-    if stop.sum() >= STOPPED_ENDS:
+    if own:
         out["end_stopped"] = round(_frames_median(ends[stop], fr[stop])[0], 3)
     return out
 

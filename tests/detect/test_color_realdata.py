@@ -34,15 +34,18 @@ def _hand_rods(palette, frames):
 def test_learned_palette_on_real_frames(tmp_path, capsys):
     out = tmp_path / "gp3.json"
     assert main(["palette", "learn", str(REAL / "gp3"), "--csv", str(REAL / "rods_gp3.csv"),
-                 "--frames-range", "500:503", "--out", str(out), "--quiet"]) == 0
+                 "--frames-range", "500:503", "--out", str(out)]) == 0
     palette = load_palette(out)
+    bias = palette.extra["geometry"]["bias_px"]
+    printed = capsys.readouterr()
+    assert f"{bias['end']:+.2f}, {bias['end_stopped']:+.2f} where a rod stops at an object" in printed.out
     assert palette.extra["learned"]["frame_numbers"] == [500, 501, 502]
     # the hand rods of frame 500 end 1.7 px short of the detector's ends, those of 501 and 502 0.0-0.2 px
     # beyond: the frame is named, and the end offset is the frames' median
     by_frame = palette.extra["learned"]["end_offset_by_frame"]
     assert by_frame[0] < -1.0 and all(abs(v) < 0.5 for v in by_frame[1:])
     assert abs(palette.extra["geometry"]["bias_px"]["end"] - np.median(by_frame)) < 1e-3
-    err = capsys.readouterr().err
+    err = printed.err
     assert "frame 500" in err and "shorter" in err and "frame 501" not in err
     # the hand rods' frame: 0.22 % larger than the image
     assert 1.001 < palette.extra["geometry"]["bias_px"]["linear"][0][0] < 1.0035

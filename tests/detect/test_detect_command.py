@@ -126,8 +126,11 @@ def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_p
     bias = load_palette(tips).extra["geometry"]["bias_px"]
     # measured on this frame: end offsets -0.27 px (silhouette ends) and +0.32 px (tips)
     assert bias["tips"] is True and abs(bias["end"]) < 0.6
-    # the summary line gives the end offsets, of the ends stopped at an object too
-    assert f"{bias['end']:+.2f}, {bias['end_stopped']:+.2f} where a rod stops" in capsys.readouterr().out
+    # the summary line gives the end offset; one frame has too few ends stopped at an object for their own
+    # (`STOPPED_ENDS`; the real frames' test reads both)
+    out_line = capsys.readouterr().out
+    assert "end_stopped" not in bias
+    assert f"ends beyond the detector's (px): {bias['end']:+.2f}" in out_line and "where a rod stops" not in out_line
     # the aspect ratios from an experiment JSON: the same as the preset's
     exp_json = tmp_path / "mixture.json"
     exp.save(exp_json)

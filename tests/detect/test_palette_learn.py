@@ -46,7 +46,8 @@ def test_learned_palette_detects_as_well_as_the_hand_palette(learned, six_frames
         det = ColorDetector(pal, aspect=aspect_ratios(exp))
         res[name] = detection_metrics(truth, stack([det(im) for im, _ in six_frames]),
                                       tracked=exp.palette.tracked)
-    # measured: hand 0.851 / 0.822 / 1.07 px, learned 0.840 / 0.823 / 0.90 px (recall / precision / median);
+    # measured: hand 0.851 / 0.822 / 1.03 px, learned 0.836 / 0.820 / 0.89 px (recall / precision / median;
+    # 0.840 / 0.823 / 0.90 px before the ends stopped at an object had their own offset, end_stopped);
     # learned without `aspect` its end offset, -0.81 px, was the tips' correction, applied a second time:
     # 0.827 / 0.817 / 1.22 px (docs/detection.md)
     assert res["learned"].recall >= res["hand"].recall - 0.03
@@ -85,11 +86,21 @@ def test_the_end_offset_applies_to_the_ends_it_was_learned_on(learned, mixture_f
     longer = ColorDetector(with_bias(0.5, True), aspect=aspect)(image)
     ln = lambda t: np.hypot(t["x2"] - t["x1"], t["y2"] - t["y1"])  # noqa: E731
     np.testing.assert_allclose(ln(longer), ln(base) + 1.0, atol=1e-3)
-    # the ends stopped at an object by their own offset, whatever the kind of the others
+    # the ends stopped at an object by their own offset, whatever the kind of the others: each end moves out
+    # along the rod by its kind's offset (0.3 px free or carried, 0.5 px stopped; none for the other kind)
     for tips in (True, False):
-        moved, stopped = ColorDetector(with_bias(0.0, tips, stopped=0.5), aspect=aspect)._detect(image)
-        np.testing.assert_allclose(ln(moved), ln(base) + 0.5 * stopped.sum(axis=1), atol=1e-3)
+        moved, stopped = ColorDetector(with_bias(0.3, tips, stopped=0.5), aspect=aspect)._detect(image)
+        assert len(moved) == len(base)
+        b1, b2, m1, m2 = (np.column_stack([t[a], t[b]]).astype(np.float64)
+                          for t in (base, moved) for a, b in (("x1", "y1"), ("x2", "y2")))
+        du = (b2 - b1) / np.linalg.norm(b2 - b1, axis=1, keepdims=True)
+        free = 0.3 if tips else 0.0
+        want1 = np.where(stopped[:, 0], 0.5, free)
+        want2 = np.where(stopped[:, 1], 0.5, free)
+        np.testing.assert_allclose(np.sum((b1 - m1) * du, axis=1), want1, atol=2e-3)
+        np.testing.assert_allclose(np.sum((m2 - b2) * du, axis=1), want2, atol=2e-3)
     assert 10 < stopped.any(axis=1).sum() < len(base) - 10
+    assert np.any(stopped[:, 0] != stopped[:, 1])
     with pytest.raises(ConfigError, match="tips"):
         ColorDetector(with_bias(0.0, "yes"))
     with pytest.raises(ConfigError, match="end_stopped"):
@@ -166,8 +177,8 @@ def test_fit_offset_recovers_a_similarity_and_the_end_offset():
     assert abs(np.hypot(*lin[:, 0]) - 1.002) < 2e-4 and abs(np.arctan2(lin[1, 0], lin[0, 0]) - 3e-4) < 2e-4
     np.testing.assert_allclose(lin @ centre + got["shift"], centre + [0.9, 0.6], atol=0.05)
     assert abs(got["end"] - 0.3) < 0.05 and "end_stopped" not in got
-    # a quarter of the ends stopped at an object, marked 1 px beyond the others: their own offset, and the
-    # others' offset as before
+    # a quarter of the ends (about 300) stopped at an object, marked 1 px beyond the others: their own
+    # offset, and the others' offset as before
     stopped = rng.random((len(pairs), 2)) < 0.25
     moved = pairs.copy()
     du = (moved[:, 1] - moved[:, 0]) / np.linalg.norm(moved[:, 1] - moved[:, 0], axis=1, keepdims=True)
@@ -179,9 +190,11 @@ def test_fit_offset_recovers_a_similarity_and_the_end_offset():
     few_stopped = np.zeros_like(stopped)
     few_stopped[:STOPPED_ENDS - 1, 0] = True
     assert "end_stopped" not in fit_offset(pairs, frames, centre=centre, stopped=few_stopped)
-    # every end stopped: both offsets from them
+    # too few stopped ends, or every end stopped: one offset of every end, as without the kinds
+    assert fit_offset(moved, frames, centre=centre, stopped=few_stopped)["end"] == fit_offset(moved, frames,
+                                                                                              centre=centre)["end"]
     got = fit_offset(pairs, frames, centre=centre, stopped=np.ones_like(stopped))
-    assert abs(got["end"] - 0.3) < 0.05 and got["end_stopped"] == got["end"]
+    assert "end_stopped" not in got and got["end"] == fit_offset(pairs, frames, centre=centre)["end"]
     # one frame marked to another convention (its ends 1.5 px longer) moves the median of the frames' medians
     # little (the pooled median by 0.3 px)
     f0 = frames == 0
