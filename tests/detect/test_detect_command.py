@@ -157,6 +157,50 @@ def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_p
     assert not (tmp_path / "b.json").exists()
 
 
+def test_palette_learn_refuses_bad_rods_and_frames(frame_dir, mixture_frames, tmp_path, capsys):
+    """Known rods that are not finite, lie far outside their image, have no colour or a colour the palette
+    lacks, an empty CSV, and learning frames of different sizes: one line naming the file, exit 2, an existing
+    palette untouched."""
+    import cv2
+
+    exp = mixture()
+    good = "\n".join(f"0,{exp.palette.names[c]},{x1:.2f},{y1:.2f},{x2:.2f},{y2:.2f}" for c, x1, y1, x2, y2 in zip(
+        mixture_frames[0][1]["color"], *(mixture_frames[0][1][k] for k in ("x1", "y1", "x2", "y2")), strict=True))
+    out = tmp_path / "kept.json"
+    exp.palette.save(out)
+    before = out.read_bytes()
+    pal_json = tmp_path / "mixture.json"
+    exp.palette.save(pal_json)
+    cases = {"nan": ("0,red,nan,2,3,4", "line 2"), "inf": ("0,red,1,2,inf,4", "finite"),
+             "outside": ("0,red,1e9,1e9,2e9,2e9", "outside"), "negative": ("0,red,-500,10,-450,20", "outside"),
+             "nocolour": ("0, ,1,2,3,4", "no colour"), "teal": ("0,teal,1,2,3,4", "teal")}
+    for name, (row, word) in cases.items():
+        path = tmp_path / f"{name}.csv"
+        path.write_text(f"frame,color,x1,y1,x2,y2\n{row}\n{good}\n")
+        assert main(["palette", "learn", str(frame_dir), "--csv", str(path), "--palette", str(pal_json),
+                     "--frames-range", "0:1", "--out", str(out), "--quiet"]) == 2, name
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(path) in err[0] and word in err[0], (name, err)
+        assert out.read_bytes() == before
+    empty = tmp_path / "empty.csv"
+    empty.write_text("frame,color,x1,y1,x2,y2\n")
+    assert main(["palette", "learn", str(frame_dir), "--csv", str(empty), "--out", str(out), "--quiet"]) == 2
+    assert "no rods" in capsys.readouterr().err and out.read_bytes() == before
+    # a learning frame of another size
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    cv2.imwrite(str(mixed / "000000.png"), mixture_frames[0][0])
+    cv2.imwrite(str(mixed / "000001.png"), cv2.resize(mixture_frames[1][0], (640, 480)))
+    rows = good.splitlines()
+    both = tmp_path / "both.csv"
+    both.write_text("frame,color,x1,y1,x2,y2\n" + "\n".join(rows + ["1" + r[1:] for r in rows]) + "\n")
+    assert main(["palette", "learn", str(mixed), "--csv", str(both), "--palette", str(pal_json), "--out", str(out),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "000001.png" in err[0] and "640 x 480" in err[0], err
+    assert out.read_bytes() == before
+
+
 def test_import_detect_is_light():
     import subprocess
     import sys

@@ -70,7 +70,11 @@ def _flat_csv(path: Path) -> dict[int, list[tuple[str, float, float, float, floa
                 except (TypeError, ValueError):
                     raise ValueError(f"{path}: line {line}: frame must be an integer and x1..y2 numbers") from None
                 if not all(math.isfinite(v) for v in vals):
-                    continue
+                    # a known rod at an unknown place: its pixels would be learned as the wall
+                    raise ValueError(f"{path}: line {line}: x1..y2 must be finite numbers (a rod whose ends are "
+                                     "not known belongs in no learning frame)")
+                if not isinstance(row["color"], str) or not row["color"].strip():
+                    raise ValueError(f"{path}: line {line}: no colour")
                 out.setdefault(frame, []).append((row["color"].strip(), *vals))
         except (csv.Error, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: not a CSV file ({exc})") from None
@@ -109,6 +113,27 @@ def _read_csv_rods(path: Path, cam: str | None):
     if "x1_" in header:
         return _particletracking(path, cam)
     return _flat_csv(path)
+
+
+#: How far outside the image (a share of its width and height) a known rod's end may lie: ends hidden past
+#: the border are marked a little outside it.
+OUTSIDE = 0.1
+
+
+def _check_inside(rods, shape: tuple[int, ...], where: str, frame: int) -> None:
+    """Refuse known rods of one frame whose ends lie far outside its image (another camera's rods, or
+    coordinates in another unit): the region and the widths would be learned from them."""
+    import numpy as np
+
+    h, w = shape[:2]
+    x = np.concatenate([np.asarray(rods["x1"], np.float64), np.asarray(rods["x2"], np.float64)])
+    y = np.concatenate([np.asarray(rods["y1"], np.float64), np.asarray(rods["y2"], np.float64)])
+    bad = ~np.isfinite(x) | ~np.isfinite(y) | (x < -OUTSIDE * w) | (x > (1 + OUTSIDE) * w) | (
+        y < -OUTSIDE * h) | (y > (1 + OUTSIDE) * h)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{where}: frame {frame}: a rod's end at ({x[i]:.6g}, {y[i]:.6g}) px lies outside its "
+                         f"{w} x {h} px image")
 
 
 def _aspects(palette, exp) -> list[float]:
@@ -159,16 +184,22 @@ def run(args: argparse.Namespace) -> int:
         if not path.exists():
             raise FileNotFoundError(f"{path}: rods CSV not found")
         by_frame = _read_csv_rods(path, args.cam)
+        if not by_frame:
+            raise ValueError(f"{path}: no rods")
         names = sorted({r[0] for rows in by_frame.values() for r in rows})
         if base is None:
             order = [c.name for c in default_palette().colors]
             unknown = [n for n in names if n not in MEASURED_RGB]
             if unknown:
-                raise ConfigError(f"--csv: unknown colour(s) {', '.join(unknown)}: give --palette with them")
+                raise ConfigError(f"{path}: unknown colour(s) {', '.join(unknown)}: give --palette with them")
             names = sorted(names, key=lambda n: order.index(n) if n in order else len(order))
             palette = Palette(tuple(Color(n, MEASURED_RGB[n], True) for n in names))
         else:
             palette = base
+            unknown = [n for n in names if n not in palette.names]
+            if unknown:
+                raise ConfigError(f"{path}: colour(s) {', '.join(unknown)} not in the palette {args.palette} (its "
+                                  f"colours: {', '.join(palette.names)})")
         for n, rows in by_frame.items():
             idx = [palette.index(r[0]) for r in rows]
             xy = np.array([r[1:] for r in rows], dtype=np.float64).reshape(-1, 4)
@@ -186,6 +217,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.frames}: none of its frames has known rods (frames with rods: "
                          f"{min(rods) if rods else '-'}…{max(rods) if rods else '-'})")
     images = [src.read(n) for n in numbers]
+    for n, img in zip(numbers, images, strict=True):
+        if img.shape != images[0].shape:
+            raise ValueError(f"{src.file(n)}: {img.shape[1]} x {img.shape[0]} px, the first learning frame "
+                             f"{images[0].shape[1]} x {images[0].shape[0]} px: the frames of one camera")
+        if args.csv:
+            _check_inside(rods[n], img.shape, args.csv, n)
     learned = learn_palette(images, [rods[n] for n in numbers], palette=palette, seed=args.seed, aspect=aspect)
     learned.extra["learned"]["frame_numbers"] = numbers
     learned.save(args.out)
