@@ -218,11 +218,15 @@ class ColorModel:
                 p = np.asarray(priors, dtype=np.float64)
             except (TypeError, ValueError):
                 raise ConfigError("palette: background.priors must be numbers") from None
-            if p.shape != (len(palette) + 1,) or np.any(p <= 0):
+            if p.shape != (len(palette) + 1,) or not np.all(np.isfinite(p) & (p > 0)):
                 raise ConfigError(f"palette: background.priors must be {len(palette) + 1} positive numbers")
         else:
             p = np.r_[np.full(len(palette), 0.15 / len(palette)), 0.85]
-        mm = max_mahalanobis if max_mahalanobis is not None else float(bg_extra.get("max_mahalanobis", 4.5))
+        mm = max_mahalanobis if max_mahalanobis is not None else bg_extra.get("max_mahalanobis", 4.5)
+        try:
+            mm = float(mm)
+        except (TypeError, ValueError):
+            raise ConfigError(f"palette: background.max_mahalanobis must be a number, got {mm!r}") from None
         if not (np.isfinite(mm) and mm > 0):
             raise ConfigError(f"palette: max_mahalanobis must be > 0, got {mm!r}")
         return cls(tuple(classes), background, np.log(p / p.sum()), wall, float(mm))

@@ -213,13 +213,18 @@ class ColorDetector:
                                      or expected < 1):
             raise ValueError(f"expected: must be an integer >= 1, got {expected!r}")
         self.expected = None if expected is None else int(expected)
+        what = "roi"
         if roi is None:
             roi = geometry.get("roi")
+            what = "palette: geometry.roi"
         self.roi = None
-        if roi is not None and len(roi) > 0:
-            r = np.asarray(roi, dtype=np.float64)
+        try:
+            r = None if roi is None else np.asarray(roi, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what}: must be a polygon of >= 3 finite (x, y) points, got {roi!r:.60}") from None
+        if r is not None and r.size > 0:
             if r.ndim != 2 or r.shape[1] != 2 or len(r) < 3 or not np.all(np.isfinite(r)):
-                raise ValueError(f"roi: must be a polygon of >= 3 finite (x, y) points, got shape {r.shape}")
+                raise ValueError(f"{what}: must be a polygon of >= 3 finite (x, y) points, got shape {r.shape}")
             self.roi = r
         if not (isinstance(min_score, int | float) and 0 <= min_score <= 1):
             raise ValueError(f"min_score: must be a number in [0, 1], got {min_score!r}")
@@ -747,7 +752,12 @@ def reference_frame(palette: Palette) -> ReferenceFrame:
         Fields that are not numbers of the right shape, a `linear` farther than 0.05 from the identity, a
         `tips` that is not a bool.
     """
-    bias = (palette.extra.get("geometry", {}) or {}).get("bias_px", {}) or {}
+    geometry = palette.extra.get("geometry", {}) or {}
+    if not isinstance(geometry, Mapping):
+        raise ConfigError("palette: geometry must be a JSON object")
+    bias = geometry.get("bias_px", {}) or {}
+    if not isinstance(bias, Mapping):
+        raise ConfigError("palette: geometry.bias_px must be a JSON object")
     try:
         shift = np.asarray(bias.get("shift", (0.0, 0.0)), dtype=np.float64)
         end = float(bias.get("end", 0.0))

@@ -75,17 +75,34 @@ def test_corrected_detections_are_kept_unless_force(frame_dir, tmp_path):
     assert store.group_attrs(out, "detections/cam1").get("corrected") is not True
 
 
-@pytest.mark.parametrize("bias, word", [({"linear": [[2.0, 0.0], [0.0, 1.0]]}, "linear"),
-                                        ({"end_stopped": "far"}, "end_stopped"),
-                                        ({"end": 0.2, "end_stopped": float("nan")}, "end_stopped")])
-def test_a_palette_with_a_bad_learned_offset_is_refused_before_detecting(frame_dir, tmp_path, capsys, bias, word):
-    pal = tmp_path / "bad.json"
-    Palette(mixture().palette.colors, extra={"geometry": {"bias_px": bias}}).save(pal)
+@pytest.mark.parametrize("extra, word", [
+    ({"geometry": {"bias_px": {"linear": [[2.0, 0.0], [0.0, 1.0]]}}}, "linear"),
+    ({"geometry": {"bias_px": {"end_stopped": "far"}}}, "end_stopped"),
+    ({"geometry": {"bias_px": {"end": 0.2, "end_stopped": float("nan")}}}, "end_stopped"),
+    ({"geometry": {"bias_px": [1, 2]}}, "bias_px"),
+    ({"geometry": "here"}, "geometry"),
+    ({"geometry": {"roi": 5}}, "roi"),
+    ({"geometry": {"roi": "abc"}}, "roi"),
+    ({"geometry": {"max_length_px": -3}}, "max_length"),
+    ({"background": {"priors": [float("nan")] * 10}}, "priors"),
+    ({"background": {"max_mahalanobis": [1, 2]}}, "max_mahalanobis"),
+    ({"background": {"wall_rgb": [1, 2]}}, "wall_rgb"),
+])
+def test_a_palette_with_a_bad_learned_field_is_refused_before_detecting(frame_dir, tmp_path, capsys, extra, word):
+    """Malformed learned fields of a palette: one line naming the palette file and the field, exit 2, before
+    any frame is read, the detections already in the experiment file kept (NaN priors once detected nothing
+    and replaced them)."""
     out = tmp_path / "exp.h5"
-    assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(out), "--palette", str(pal), "--quiet"]) == 2
+    assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(out), "--quiet"]) == 0
+    before = store.read_table(out, "detections/cam1")
+    pal = tmp_path / "bad.json"
+    Palette(mixture().palette.colors, extra=extra).save(pal)
+    assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(out), "--palette", str(pal), "--quiet",
+                 "--force"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and str(pal) in err[0] and word in err[0]
-    assert not out.exists()
+    assert len(err) == 1 and str(pal) in err[0] and word in err[0], err
+    after = store.read_table(out, "detections/cam1")
+    assert len(after) == len(before) > 0 and np.array_equal(after["x1"], before["x1"])
 
 
 def test_detect_frames_validates(frame_dir):

@@ -26,6 +26,19 @@ def existing_file(path: str, what: str) -> Path:
     return p
 
 
+def check_palette(palette, path: str) -> None:
+    """Every field of a palette as the colour detector reads it (colour models, background, widths, region,
+    the learned frame), checked before any frame is read; a ConfigError names the palette's file `path`.
+    """
+    from detect.color import ColorDetector
+    from tracker.config import ConfigError
+
+    try:
+        ColorDetector(palette)
+    except (ConfigError, ValueError, TypeError) as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
 def palette_frame(palette, path: str):
     """A palette's learned frame of the reference rods (`detect.color.reference_frame`: linear, shift, end,
     tips, end_stopped), its fields checked before any frame is read; a ConfigError names the palette's file `path`.

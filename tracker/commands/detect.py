@@ -6,7 +6,7 @@ import argparse
 import importlib.util
 import sys
 
-from tracker.commands._common import existing_file, frame_range, palette_frame
+from tracker.commands._common import check_palette, existing_file, frame_range
 
 HELP = "detect rods in one camera's frames (a folder of images or a video)"
 DESCRIPTION = """\
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     palette = load_palette(existing_file(args.palette, "palette")) if args.palette else None
     if palette is not None:
-        palette_frame(palette, args.palette)
+        check_palette(palette, args.palette)
     experiment = load_experiment(existing_file(args.experiment, "experiment")) if args.experiment else None
     if experiment is not None and Path(args.out).exists():
         raise ValueError(f"--experiment: {args.out} exists already and has its experiment (/config)")

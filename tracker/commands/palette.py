@@ -122,7 +122,8 @@ OUTSIDE = 0.1
 
 def _check_inside(rods, shape: tuple[int, ...], where: str, frame: int) -> None:
     """Refuse known rods of one frame whose ends lie far outside its image (another camera's rods, or
-    coordinates in another unit): the region and the widths would be learned from them."""
+    coordinates in another unit): the region and the widths would be learned from them.
+    """
     import numpy as np
 
     h, w = shape[:2]
