@@ -28,7 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from detect.frames import FrameError, numbered_images
+from detect.frames import FrameError, numbered_images, read_image
 from tracker.config import Experiment, Palette
 
 __all__ = [
@@ -427,9 +427,11 @@ def labels_from_columns(frame: np.ndarray, color: Sequence[str], p1: np.ndarray,
     for f in use:
         rows = np.nonzero((frame == f) & ok)[0]
         path = frames[int(f)]
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise TrainingDataError(f"{path}: not a readable image")
+        try:
+            # the decoding of `rodtrack detect` (a truncated file is refused, not trained on in part)
+            image = read_image(path)
+        except FrameError as exc:
+            raise TrainingDataError(str(exc)) from None
         q1, q2 = p1[rows], p2[rows]
         wr = w[rows]
         # hand labels know no depth: an end inside any other labelled rod is of unknown visibility
@@ -451,18 +453,28 @@ def labels_from_rods_csv(path: str | os.PathLike, frames: Mapping[int, Path], *,
     p = Path(path)
     if not p.is_file():
         raise TrainingDataError(f"{p}: rods CSV not found")
-    with open(p, newline="") as f:
-        reader = csv.DictReader(f)
-        need = ("frame", "color", "x1", "y1", "x2", "y2")
-        missing = [c for c in need if c not in (reader.fieldnames or [])]
-        if missing:
-            raise TrainingDataError(f"{p}: missing column '{missing[0]}' (need {', '.join(need)})")
-        rows = list(reader)
+    try:
+        with open(p, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            need = ("frame", "color", "x1", "y1", "x2", "y2")
+            missing = [c for c in need if c not in (reader.fieldnames or [])]
+            if missing:
+                raise TrainingDataError(f"{p}: missing column '{missing[0]}' (need {', '.join(need)})")
+            rows = list(reader)
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise TrainingDataError(f"{p}: not a CSV file ({exc})") from None
     try:
         frame = np.array([int(r["frame"]) for r in rows], dtype=np.int64)
         xy = np.array([[float(r[k]) for k in ("x1", "y1", "x2", "y2")] for r in rows], dtype=np.float64)
-    except ValueError as e:
-        raise TrainingDataError(f"{p}: a frame or coordinate cell is not a number ({e})") from None
+    except (TypeError, ValueError) as e:
+        raise TrainingDataError(f"{p}: a frame or coordinate cell is missing or not a number ({e})") from None
+    bad = np.flatnonzero(~np.all(np.isfinite(xy), axis=1))
+    if len(bad):
+        # a hand-corrected rod at an unknown place would be trained on as background
+        raise TrainingDataError(f"{p}: line {int(bad[0]) + 2}: x1..y2 must be finite numbers")
+    if any(not isinstance(r["color"], str) or not r["color"].strip() for r in rows):
+        line = next(i for i, r in enumerate(rows) if not isinstance(r["color"], str) or not r["color"].strip())
+        raise TrainingDataError(f"{p}: line {line + 2}: no colour")
     color = [r["color"].strip() for r in rows]
     return labels_from_columns(frame, color, xy[:, :2].reshape(-1, 2), xy[:, 2:].reshape(-1, 2), frames,
                                classes=classes, frame_range=frame_range, source=str(p))

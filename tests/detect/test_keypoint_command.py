@@ -77,6 +77,32 @@ def test_finetune_from_a_rods_csv(tmp_path):
     assert m.training["init"].endswith("model_v1.pt")
 
 
+def test_a_rods_csv_with_bad_rows_or_a_truncated_frame_is_refused(tmp_path):
+    """Rods that are not finite or have no colour, cells missing from a short row, a frame file cut short:
+    a TrainingDataError naming the file (and the line), not rods trained on as background or half a frame."""
+    from detect.keypoint.data import TrainingDataError
+
+    frames = _write_drawn(tmp_path / "frames")
+    names = mixture().palette.names
+    good = [f"100,{names[frames[0].cls[i]]},{i},{a},{b},{c},{d}"
+            for i, (a, b, c, d) in enumerate(np.hstack([frames[0].p1, frames[0].p2]))]
+    folder = read_frame_folder(tmp_path / "frames")
+    for name, row, word in (("nan", "100,red,9,nan,2,3,4", "line 2"), ("inf", "100,red,9,1,2,inf,4", "finite"),
+                            ("nocolour", "100, ,9,1,2,3,4", "no colour"), ("short", "100,red,9,1,2", "missing")):
+        path = tmp_path / f"{name}.csv"
+        path.write_text("frame,color,particle,x1,y1,x2,y2\n" + "\n".join([row, *good]) + "\n")
+        with pytest.raises(TrainingDataError, match=word) as info:
+            labels_from_rods_csv(path, folder, classes=names)
+        assert str(path) in str(info.value), name
+    ok = tmp_path / "ok.csv"
+    ok.write_text("frame,color,particle,x1,y1,x2,y2\n" + "\n".join(good) + "\n")
+    first = folder[100]
+    data = first.read_bytes()
+    first.write_bytes(data[: len(data) // 2])
+    with pytest.raises(TrainingDataError, match=first.name):
+        labels_from_rods_csv(ok, folder, classes=names)
+
+
 def test_finetune_needs_corrected_detections(tmp_path, capsys):
     frames = _write_drawn(tmp_path / "frames")
     exp = mixture()

@@ -182,8 +182,13 @@ def _real_frames(args: argparse.Namespace, classes: list[str]) -> list:
         return labels_from_experiment(args.finetune, frames, cam=args.cam, classes=classes, frame_range=rng)
     path = Path(args.csv)
     if path.is_file():
-        with open(path, newline="") as fh:
-            header = next(csv.reader(fh), [])
+        try:
+            with open(path, newline="", encoding="utf-8") as fh:
+                header = next(csv.reader(fh), [])
+        except (UnicodeDecodeError, csv.Error) as exc:
+            raise ValueError(f"{path}: not a CSV file ({exc})") from None
+        if not header:
+            raise ValueError(f"{path}: empty file")
         if "color" in header:
             return labels_from_rods_csv(path, frames, classes=classes, frame_range=rng)
     return _particletracking_labels(path, frames, classes, args.cam, rng)
