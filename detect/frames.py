@@ -99,7 +99,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     FrameError
-        Missing file, or not an image OpenCV can decode.
+        Missing file, not an image OpenCV can decode, or smaller than 8 x 8 px.
     """
     p = Path(path)
     if not p.is_file():
@@ -108,6 +108,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     img = decode_image(data)
     if img is None:
         raise FrameError(f"{p}: not an image OpenCV can decode (corrupt or of another format)")
+    if img.shape[0] < 8 or img.shape[1] < 8:
+        raise FrameError(f"{p}: {img.shape[1]} x {img.shape[0]} px, too small for a camera frame (8 x 8 at least)")
     return img
 
 

@@ -199,6 +199,12 @@ def test_palette_learn_refuses_bad_rods_and_frames(frame_dir, mixture_frames, tm
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and str(path) in err[0] and word in err[0], (name, err)
         assert out.read_bytes() == before
+    # an --out in a missing folder, or a folder: refused before learning
+    for bad_out in (tmp_path / "nowhere" / "p.json", tmp_path):
+        assert main(["palette", "learn", str(frame_dir), "--csv", str(tmp_path / "nan.csv"), "--out", str(bad_out),
+                     "--quiet"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and ("folder not found" in err[0] or "is a folder" in err[0]), err
     empty = tmp_path / "empty.csv"
     empty.write_text("frame,color,x1,y1,x2,y2\n")
     assert main(["palette", "learn", str(frame_dir), "--csv", str(empty), "--out", str(out), "--quiet"]) == 2

@@ -111,3 +111,7 @@ def test_read_image_names_the_bad_file(picture, tmp_path):
         read_image(bad)
     with pytest.raises(FrameError, match="000003.jpg: image not found"):
         read_image(tmp_path / "000003.jpg")
+    tiny = tmp_path / "000004.png"
+    cv2.imwrite(str(tiny), picture[:4, :4])
+    with pytest.raises(FrameError, match="000004.png: 4 x 4 px, too small"):
+        read_image(tiny)

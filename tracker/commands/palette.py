@@ -162,6 +162,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.experiment and not (args.tips and args.csv):
         raise ValueError("--experiment: only with --tips and --csv (with --truth the simulation's experiment is used)")
+    out = Path(args.out)
+    if out.is_dir():
+        raise ValueError(f"{out}: is a folder (--out names the palette JSON to write)")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"{out.parent}: folder not found (for --out {out})")
     src = FrameSource(args.frames, frame_range=frame_range(args.frame_range))
     if src.kind != "images":
         raise ValueError(f"{args.frames}: palette learn needs a folder of numbered images")
