@@ -199,6 +199,10 @@ def test_palette_learn_refuses_bad_rods_and_frames(frame_dir, mixture_frames, tm
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and str(path) in err[0] and word in err[0], (name, err)
         assert out.read_bytes() == before
+    # a reversed frame range is named by its option
+    assert main(["palette", "learn", str(frame_dir), "--csv", str(tmp_path / "nan.csv"), "--frames-range", "5:3",
+                 "--out", str(out), "--quiet"]) == 2
+    assert "--frames-range: expected 0 <= A < B" in capsys.readouterr().err
     # an --out in a missing folder, or a folder: refused before learning
     for bad_out in (tmp_path / "nowhere" / "p.json", tmp_path):
         assert main(["palette", "learn", str(frame_dir), "--csv", str(tmp_path / "nan.csv"), "--out", str(bad_out),

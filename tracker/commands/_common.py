@@ -173,8 +173,8 @@ def collision_params(args: argparse.Namespace):
     return CollisionParams() if args.wall_tol is None else CollisionParams(wall_tol=args.wall_tol)
 
 
-def frame_range(text: str | None) -> tuple[int, int | None] | None:
-    """Parse ``A:B`` (B exclusive, either side may be empty) into (A, B or None)."""
+def frame_range(text: str | None, option: str = "--frames-range") -> tuple[int, int | None] | None:
+    """Parse ``A:B`` (B exclusive, either side may be empty) into (A, B or None); errors name `option`."""
     if text is None:
         return None
     a, sep, b = text.partition(":")
@@ -182,9 +182,9 @@ def frame_range(text: str | None) -> tuple[int, int | None] | None:
         start = int(a) if a else 0
         stop = int(b) if b else None
     except ValueError:
-        raise ValueError(f"--frames: expected A:B with integers, got {text!r}") from None
+        raise ValueError(f"{option}: expected A:B with integers, got {text!r}") from None
     if not sep:
         stop = start + 1
     if start < 0 or (stop is not None and stop <= start):
-        raise ValueError(f"--frames: expected 0 <= A < B, got {text!r}")
+        raise ValueError(f"{option}: expected 0 <= A < B, got {text!r}")
     return start, stop

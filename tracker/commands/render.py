@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if args.scheduler:
         raise ValueError("--scheduler: rodtrack render spreads frames over local processes only (use --workers)")
     sim = existing_file(args.sim, "experiment file")
-    frames = frame_range(args.frames)
+    frames = frame_range(args.frames, "--frames")
     rig = load_calibration(args.calib) if args.calib else None
     tables = render_drop(sim, args.out, rig=rig, frames=frames, fmt=args.format, workers=args.workers,
                          seed=args.seed, quiet=args.quiet)
