@@ -141,6 +141,42 @@ def decode_image(data: np.ndarray | bytes) -> np.ndarray | None:
     return cv2.imdecode(buf, cv2.IMREAD_COLOR)
 
 
+#: JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic): they carry the image size.
+_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(width, height) of a JPEG or PNG file from its header, without decoding it; None for other formats, or
+    when the header does not say (a JPEG whose frame header lies beyond its first 256 kB).
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+        if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and len(head) >= 24:
+            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if head[:2] != b"\xff\xd8":
+            return None
+        i = 2
+        while True:
+            if i + 9 > len(head):
+                # the segments before the frame header run past what was read (an Exif thumbnail)
+                more = fh.read(min(len(head), 256 * 1024 - len(head)))
+                if not more:
+                    return None
+                head += more
+                continue
+            if head[i] != 0xFF:
+                return None
+            marker = head[i + 1]
+            if marker == 0xFF:
+                i += 1
+                continue
+            if marker in _SOF:
+                return int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big")
+            if marker == 0xDA:
+                return None
+            i += 2 + int.from_bytes(head[i + 2:i + 4], "big")
+
+
 def _plain_jpeg(buf: np.ndarray) -> bool:
     """Whether `buf` starts as a JPEG whose header segments (up to the first scan) hold no Exif block."""
     n = buf.size
@@ -229,6 +265,31 @@ class FrameSource:
             start, stop = self.frame_range
             n = max(0, (n if stop is None else min(n, stop)) - start)
         return n
+
+    def check_sizes(self) -> None:
+        """A folder's frames are of one size: a frame whose JPEG or PNG header gives another than the first's
+        is refused (the headers only: other formats and videos are not checked).
+
+        Raises
+        ------
+        FrameError
+            Naming the first frame of another size, and both sizes.
+        """
+        if self._files is None:
+            return
+        first = None
+        for n, f in self._files.items():
+            try:
+                size = image_size(f)
+            except OSError:
+                continue  # read_image names it when the frame is read
+            if size is None:
+                continue
+            if first is None:
+                first = (n, size)
+            elif size != first[1]:
+                raise FrameError(f"{f}: {size[0]} x {size[1]} px, frame {first[0]} {first[1][0]} x "
+                                 f"{first[1][1]} px: the frames of one camera are of one size")
 
     def file(self, frame: int) -> Path:
         """The image file of `frame` (folders only)."""

@@ -115,3 +115,21 @@ def test_read_image_names_the_bad_file(picture, tmp_path):
     cv2.imwrite(str(tiny), picture[:4, :4])
     with pytest.raises(FrameError, match="000004.png: 4 x 4 px, too small"):
         read_image(tiny)
+
+
+def test_image_size_and_a_folder_of_mixed_sizes(picture, tmp_path):
+    """`image_size` reads a JPEG's or PNG's size from its header; `FrameSource.check_sizes` refuses a folder
+    whose frames differ in size, naming the first odd one (`rodtrack detect` and `process` check it)."""
+    from detect.frames import FrameSource, image_size
+
+    h, w = picture.shape[:2]
+    cv2.imwrite(str(tmp_path / "000001.jpg"), picture)
+    cv2.imwrite(str(tmp_path / "000002.png"), picture)
+    assert image_size(tmp_path / "000001.jpg") == (w, h) and image_size(tmp_path / "000002.png") == (w, h)
+    (tmp_path / "000003.jpg").write_bytes((tmp_path / "000001.jpg").read_bytes()[:20])
+    assert image_size(tmp_path / "000003.jpg") is None  # cut before its frame header: read_image names it
+    FrameSource(tmp_path).check_sizes()
+    cv2.imwrite(str(tmp_path / "000004.jpg"), cv2.resize(picture, (w // 2, h // 2)))
+    with pytest.raises(FrameError, match=f"000004.jpg: {w // 2} x {h // 2} px, frame 1 {w} x {h} px"):
+        FrameSource(tmp_path).check_sizes()
+    FrameSource(tmp_path, frame_range=(1, 4)).check_sizes()
