@@ -309,6 +309,8 @@ def detect_experiment(frames: str | os.PathLike, *, cam: str, out: str | os.Path
     if method not in ("color", "keypoint"):
         raise ValueError(f"method: must be 'color' or 'keypoint', got {method!r}")
     outp = Path(out)
+    if outp.is_dir():
+        raise store.StoreError(f"{outp}: is a folder, not an experiment file")
     if not outp.parent.is_dir():
         raise store.StoreError(f"{outp}: folder {outp.parent} does not exist")
     exp, create = _experiment_for(outp, palette=palette, experiment=experiment)

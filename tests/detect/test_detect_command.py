@@ -105,6 +105,12 @@ def test_a_palette_with_a_bad_learned_field_is_refused_before_detecting(frame_di
     assert len(after) == len(before) > 0 and np.array_equal(after["x1"], before["x1"])
 
 
+def test_detect_into_a_folder_is_refused(frame_dir, tmp_path, capsys):
+    assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a folder" in err[0], err
+
+
 def test_detect_frames_validates(frame_dir):
     with pytest.raises(ValueError, match="workers"):
         detect_frames(frame_dir, palette=mixture().palette, workers=0)
@@ -199,6 +205,12 @@ def test_palette_learn_refuses_bad_rods_and_frames(frame_dir, mixture_frames, tm
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and str(path) in err[0] and word in err[0], (name, err)
         assert out.read_bytes() == before
+    # a palette with no tracked colour
+    none = tmp_path / "none.json"
+    Palette(tuple(Color(c.name, c.rgb, False, c.rodtype) for c in exp.palette.colors)).save(none)
+    assert main(["palette", "learn", str(frame_dir), "--csv", str(tmp_path / "nan.csv"), "--palette", str(none),
+                 "--out", str(out), "--quiet"]) == 2
+    assert f"{none}: no colour is tracked" in capsys.readouterr().err
     # a reversed frame range is named by its option
     assert main(["palette", "learn", str(frame_dir), "--csv", str(tmp_path / "nan.csv"), "--frames-range", "5:3",
                  "--out", str(out), "--quiet"]) == 2

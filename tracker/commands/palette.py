@@ -171,6 +171,8 @@ def run(args: argparse.Namespace) -> int:
     if src.kind != "images":
         raise ValueError(f"{args.frames}: palette learn needs a folder of numbered images")
     base = load_palette(existing_file(args.palette, "palette")) if args.palette else None
+    if base is not None and not base.tracked:
+        raise ConfigError(f"{args.palette}: no colour is tracked (nothing to learn)")
     rods: dict[int, Table] = {}
     if args.truth:
         truth = existing_file(args.truth, "simulated experiment file")
