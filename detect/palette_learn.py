@@ -531,6 +531,8 @@ def learn_palette(frames: Sequence[np.ndarray], rods: Sequence[Table], *, palett
         "detections_on_learning_frames": n_det,
         # per learning frame (in the order given) the median end offset, px (None: too few rods matched)
         "end_offset_by_frame": [end_by_frame.get(i) for i in range(len(frames))],
+        # the matched ends stopped at an object (``bias_px.end_stopped`` from STOPPED_ENDS of them on)
+        "stopped_ends": int(stopped.sum()),
     }
     try:
         return Palette(tuple(out_colors), extra=pal_extra)

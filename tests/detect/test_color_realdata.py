@@ -38,7 +38,8 @@ def test_learned_palette_on_real_frames(tmp_path, capsys):
     palette = load_palette(out)
     bias = palette.extra["geometry"]["bias_px"]
     printed = capsys.readouterr()
-    assert f"{bias['end']:+.2f}, {bias['end_stopped']:+.2f} where a rod stops at an object" in printed.out
+    assert (f"{bias['end']:+.2f}, {bias['end_stopped']:+.2f} where a rod stops at an object (from "
+            f"{palette.extra['learned']['stopped_ends']} such ends)") in printed.out
     assert palette.extra["learned"]["frame_numbers"] == [500, 501, 502]
     # the hand rods of frame 500 end 1.7 px short of the detector's ends, those of 501 and 502 0.0-0.2 px
     # beyond: the frame is named, and the end offset is the frames' median
@@ -52,6 +53,7 @@ def test_learned_palette_on_real_frames(tmp_path, capsys):
     # where a rod meets another object the detector stops at its colour's last pixels and the hand rods go
     # on 0.7 px (the free ends: -0.08 px)
     assert 0.4 < palette.extra["geometry"]["bias_px"]["end_stopped"] < 1.0
+    assert palette.extra["learned"]["stopped_ends"] >= 200  # 216 of the 1000 matched ends
     assert len(palette.tracked) == 8  # black rods are tracked in these frames
     det = ColorDetector(palette)
     src = FrameSource(REAL / "gp3", frame_range=(503, 520))

@@ -152,7 +152,7 @@ def test_rodtrack_palette_learn_from_a_flat_csv(frame_dir, mixture_frames, tmp_p
     # the summary line gives the end offset; one frame has too few ends stopped at an object for their own
     # (`STOPPED_ENDS`; the real frames' test reads both)
     out_line = capsys.readouterr().out
-    assert "end_stopped" not in bias
+    assert "end_stopped" not in bias and 0 < load_palette(tips).extra["learned"]["stopped_ends"] < 100
     assert f"ends beyond the detector's (px): {bias['end']:+.2f}" in out_line and "where a rod stops" not in out_line
     # the aspect ratios from an experiment JSON: the same as the preset's
     exp_json = tmp_path / "mixture.json"

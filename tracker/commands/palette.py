@@ -249,7 +249,8 @@ def run(args: argparse.Namespace) -> int:
         bias = learned.extra["geometry"].get("bias_px")
         ends = "" if bias is None else (
             f"; the reference rods' ends beyond the detector's (px): {bias['end']:+.2f}"
-            + (f", {bias['end_stopped']:+.2f} where a rod stops at an object" if "end_stopped" in bias else ""))
+            + (f", {bias['end_stopped']:+.2f} where a rod stops at an object (from "
+               f"{learned.extra['learned']['stopped_ends']} such ends)" if "end_stopped" in bias else ""))
         print(f"rodtrack palette learn: {args.out}: {len(numbers)} frames, {info['rods']} rods; recall on those "
               f"frames {info['recall_on_learning_frames']}; widths (px): {widths}{ends}")
     return 0
