@@ -264,6 +264,9 @@ class ColorDetector:
             # stopped at an object are no tips either way: their own offset stays, where one was learned)
             self._end_bias = 0.0
         self._stopped_bias = self._end_bias if ref.end_stopped is None else ref.end_stopped
+        # whether detections move into the reference rods' frame at all (most palettes: no)
+        self._to_reference = bool(self._end_bias != 0.0 or self._stopped_bias != 0.0 or np.any(self._shift != 0.0)
+                                  or np.any(self._linear != np.eye(2)))
 
     # ---- parameters ------------------------------------------------------------------------------------
     def params(self) -> dict[str, Any]:
@@ -473,8 +476,7 @@ class ColorDetector:
             stopped &= np.column_stack([np.all(q1 == c1, axis=1), np.all(q2 == c2, axis=1)])
             if self.aspect is not None:
                 q1, q2 = _retip(q1, q2, width, self.aspect[lab], flags, tip_shift)
-        if len(out) and (self._end_bias != 0.0 or self._stopped_bias != 0.0 or np.any(self._shift != 0.0)
-                         or np.any(self._linear != np.eye(2))):
+        if len(out) and self._to_reference:
             # the reference rods' convention: their frame (a similarity, or a shift), then their ends (those
             # stopped at an object by their own offset)
             q1 = q1 @ self._linear.T + self._shift

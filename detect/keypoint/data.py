@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from detect.frames import FrameError, numbered_images, read_image
+from detect.rods_csv import read_rods_csv
 from tracker.config import Experiment, Palette
 
 __all__ = [
@@ -446,36 +447,15 @@ def labels_from_columns(frame: np.ndarray, color: Sequence[str], p1: np.ndarray,
 def labels_from_rods_csv(path: str | os.PathLike, frames: Mapping[int, Path], *, classes: Sequence[str],
                          frame_range: tuple[int, int | None] | None = None) -> list[LabelledFrame]:
     """Labelled frames from a rods CSV with the columns ``frame, color, x1, y1, x2, y2`` (colour names;
-    more columns allowed), as in ../shared/realdata/rods_gp3.csv; see `labels_from_columns`.
+    more columns allowed), as in ../shared/realdata/rods_gp3.csv (`detect.rods_csv`); see `labels_from_columns`.
     """
-    import csv
-
     p = Path(path)
     if not p.is_file():
         raise TrainingDataError(f"{p}: rods CSV not found")
     try:
-        with open(p, newline="", encoding="utf-8") as f:
-            reader = csv.DictReader(f)
-            need = ("frame", "color", "x1", "y1", "x2", "y2")
-            missing = [c for c in need if c not in (reader.fieldnames or [])]
-            if missing:
-                raise TrainingDataError(f"{p}: missing column '{missing[0]}' (need {', '.join(need)})")
-            rows = list(reader)
-    except (UnicodeDecodeError, csv.Error) as exc:
-        raise TrainingDataError(f"{p}: not a CSV file ({exc})") from None
-    try:
-        frame = np.array([int(r["frame"]) for r in rows], dtype=np.int64)
-        xy = np.array([[float(r[k]) for k in ("x1", "y1", "x2", "y2")] for r in rows], dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise TrainingDataError(f"{p}: a frame or coordinate cell is missing or not a number ({e})") from None
-    bad = np.flatnonzero(~np.all(np.isfinite(xy), axis=1))
-    if len(bad):
-        # a hand-corrected rod at an unknown place would be trained on as background
-        raise TrainingDataError(f"{p}: line {int(bad[0]) + 2}: x1..y2 must be finite numbers")
-    if any(not isinstance(r["color"], str) or not r["color"].strip() for r in rows):
-        line = next(i for i, r in enumerate(rows) if not isinstance(r["color"], str) or not r["color"].strip())
-        raise TrainingDataError(f"{p}: line {line + 2}: no colour")
-    color = [r["color"].strip() for r in rows]
+        frame, color, xy = read_rods_csv(p)
+    except ValueError as exc:
+        raise TrainingDataError(str(exc)) from None
     return labels_from_columns(frame, color, xy[:, :2].reshape(-1, 2), xy[:, 2:].reshape(-1, 2), frames,
                                classes=classes, frame_range=frame_range, source=str(p))
 

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
-import math
 import sys
 from pathlib import Path
 
@@ -22,8 +20,6 @@ rods_df_<colour>.csv folder with --cam) or the truth of a simulated drop (--trut
 #: A learning frame whose rods' median end offset differs from the frames' median by more than this (px) is
 #: named in a warning (the hand rods of real frame 500 are marked 1.7 px shorter at each end than the others).
 ODD_FRAME_PX = 1.0
-#: Columns of the flat rods CSV (``particle`` and others are ignored).
-FLAT_COLUMNS = ("frame", "color", "x1", "y1", "x2", "y2")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -55,29 +51,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _flat_csv(path: Path) -> dict[int, list[tuple[str, float, float, float, float]]]:
-    """Rows of a flat rods CSV by frame: (colour name, x1, y1, x2, y2)."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        try:
-            reader = csv.DictReader(fh)
-            missing = [c for c in FLAT_COLUMNS if c not in (reader.fieldnames or [])]
-            if missing:
-                raise ValueError(f"{path}: missing column(s) {', '.join(missing)}")
-            out: dict[int, list] = {}
-            for line, row in enumerate(reader, start=2):
-                try:
-                    frame = int(row["frame"])
-                    vals = [float(row[c]) for c in ("x1", "y1", "x2", "y2")]
-                except (TypeError, ValueError):
-                    raise ValueError(f"{path}: line {line}: frame must be an integer and x1..y2 numbers") from None
-                if not all(math.isfinite(v) for v in vals):
-                    # a known rod at an unknown place: its pixels would be learned as the wall
-                    raise ValueError(f"{path}: line {line}: x1..y2 must be finite numbers (a rod whose ends are "
-                                     "not known belongs in no learning frame)")
-                if not isinstance(row["color"], str) or not row["color"].strip():
-                    raise ValueError(f"{path}: line {line}: no colour")
-                out.setdefault(frame, []).append((row["color"].strip(), *vals))
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise ValueError(f"{path}: not a CSV file ({exc})") from None
+    """Rows of a flat rods CSV by frame: (colour name, x1, y1, x2, y2) (`detect.rods_csv`)."""
+    from detect.rods_csv import read_rods_csv
+
+    frame, color, ends = read_rods_csv(path)
+    out: dict[int, list] = {}
+    for f, c, e in zip(frame.tolist(), color, ends.tolist(), strict=True):
+        out.setdefault(f, []).append((c, *e))
     return out
 
 
@@ -129,8 +109,8 @@ def _check_inside(rods, shape: tuple[int, ...], where: str, frame: int) -> None:
     h, w = shape[:2]
     x = np.concatenate([np.asarray(rods["x1"], np.float64), np.asarray(rods["x2"], np.float64)])
     y = np.concatenate([np.asarray(rods["y1"], np.float64), np.asarray(rods["y2"], np.float64)])
-    bad = ~np.isfinite(x) | ~np.isfinite(y) | (x < -OUTSIDE * w) | (x > (1 + OUTSIDE) * w) | (
-        y < -OUTSIDE * h) | (y > (1 + OUTSIDE) * h)
+    # (the readers give finite ends only)
+    bad = (x < -OUTSIDE * w) | (x > (1 + OUTSIDE) * w) | (y < -OUTSIDE * h) | (y > (1 + OUTSIDE) * h)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f"{where}: frame {frame}: a rod's end at ({x[i]:.6g}, {y[i]:.6g}) px lies outside its "
