@@ -145,6 +145,25 @@ def decode_image(data: np.ndarray | bytes) -> np.ndarray | None:
 _SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
 
 
+def _jpeg_segments(buf) -> Iterator[tuple[int, int]]:
+    """(marker, offset) of a JPEG's header segments in `buf` (bytes or a uint8 array), from the one after the
+    start of image: fill bytes skipped, up to the start of scan (yielded last), a byte that is no marker,
+    or the end of `buf` (the marker and its length must lie in it).
+    """
+    i, n = 2, len(buf)
+    while i + 4 <= n:
+        if buf[i] != 0xFF:
+            return
+        marker = int(buf[i + 1])
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        yield marker, i
+        if marker == 0xDA:  # start of scan: the header is over
+            return
+        i += 2 + ((int(buf[i + 2]) << 8) | int(buf[i + 3]))
+
+
 def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
     """(width, height) of a JPEG or PNG file from its header, without decoding it; None for other formats, or
     when the header does not say (a JPEG whose frame header lies beyond its first 256 kB).
@@ -155,47 +174,28 @@ def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
             return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
         if head[:2] != b"\xff\xd8":
             return None
-        i = 2
         while True:
-            if i + 9 > len(head):
-                # the segments before the frame header run past what was read (an Exif thumbnail)
-                more = fh.read(min(len(head), 256 * 1024 - len(head)))
-                if not more:
+            for marker, i in _jpeg_segments(head):
+                if marker in _SOF and i + 9 <= len(head):
+                    return int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big")
+                if marker == 0xDA:
                     return None
-                head += more
-                continue
-            if head[i] != 0xFF:
+            # the segments before the frame header run past what was read (an Exif thumbnail)
+            more = fh.read(min(len(head), 256 * 1024 - len(head)))
+            if not more:
                 return None
-            marker = head[i + 1]
-            if marker == 0xFF:
-                i += 1
-                continue
-            if marker in _SOF:
-                return int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big")
-            if marker == 0xDA:
-                return None
-            i += 2 + int.from_bytes(head[i + 2:i + 4], "big")
+            head += more
 
 
 def _plain_jpeg(buf: np.ndarray) -> bool:
     """Whether `buf` starts as a JPEG whose header segments (up to the first scan) hold no Exif block."""
-    n = buf.size
-    if n < 4 or buf[0] != 0xFF or buf[1] != 0xD8:
+    if buf.size < 4 or buf[0] != 0xFF or buf[1] != 0xD8:
         return False
-    i = 2
-    while i + 4 <= n:
-        if buf[i] != 0xFF:
-            return False
-        marker = int(buf[i + 1])
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker == 0xDA:  # start of scan: the header is over
+    for marker, i in _jpeg_segments(buf):
+        if marker == 0xDA:
             return True
-        size = (int(buf[i + 2]) << 8) | int(buf[i + 3])
         if marker == 0xE1 and buf[i + 4:i + 8].tobytes() == b"Exif":
             return False
-        i += 2 + size
     return False
 
 
