@@ -21,12 +21,12 @@ import re
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-__all__ = ["FrameError", "FrameSource", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "check_image", "decode_image",
-           "numbered_images", "prefetch", "read_image"]
+__all__ = ["FrameError", "FrameSource", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "ImageHeader", "check_image",
+           "decode_image", "image_header", "image_size", "numbered_images", "prefetch", "read_image"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
@@ -99,12 +99,16 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     FrameError
-        Missing file, not an image OpenCV can decode, or smaller than 8 x 8 px.
+        Missing file, not an image OpenCV can decode, a greyscale JPEG or PNG (OpenCV would give it three
+        equal channels, in which no colour is found), or smaller than 8 x 8 px.
     """
     p = Path(path)
     if not p.is_file():
         raise FrameError(f"{p}: image not found")
     data = np.fromfile(p, dtype=np.uint8)
+    header = _header_of(data[:65536].tobytes())
+    if header and header.channels < 3:
+        raise _grey(p, header.channels)
     img = decode_image(data)
     if img is None:
         raise FrameError(f"{p}: not an image OpenCV can decode (corrupt or of another format)")
@@ -164,27 +168,59 @@ def _jpeg_segments(buf) -> Iterator[tuple[int, int]]:
         i += 2 + ((int(buf[i + 2]) << 8) | int(buf[i + 3]))
 
 
-def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
-    """(width, height) of a JPEG or PNG file from its header, without decoding it; None for other formats, or
-    when the header does not say (a JPEG whose frame header lies beyond its first 256 kB).
+class ImageHeader(NamedTuple):
+    """What a JPEG's or PNG's header says of its image."""
+
+    width: int
+    height: int
+    #: colour channels coded in the file: 1 for greyscale (2 for greyscale with alpha), 3 or 4 for colour
+    channels: int
+
+
+def _header_of(head: bytes) -> ImageHeader | None | bool:
+    """The header of a JPEG or PNG whose first bytes are `head`; None when it is of neither format or the
+    header does not say; False when the JPEG's frame header may lie beyond `head`.
+    """
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and len(head) >= 26:
+        channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(head[25], 3)
+        return ImageHeader(int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), channels)
+    if head[:2] != b"\xff\xd8":
+        return None
+    for marker, i in _jpeg_segments(head):
+        if marker in _SOF and i + 10 <= len(head):
+            return ImageHeader(int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big"),
+                               head[i + 9])
+        if marker == 0xDA:
+            return None
+    return False
+
+
+def image_header(path: str | os.PathLike) -> ImageHeader | None:
+    """Width, height and colour channels of a JPEG or PNG file from its header, without decoding it; None for
+    other formats, or when the header does not say (a JPEG whose frame header lies beyond its first 256 kB).
     """
     with open(path, "rb") as fh:
         head = fh.read(4096)
-        if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and len(head) >= 24:
-            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        if head[:2] != b"\xff\xd8":
-            return None
         while True:
-            for marker, i in _jpeg_segments(head):
-                if marker in _SOF and i + 9 <= len(head):
-                    return int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big")
-                if marker == 0xDA:
-                    return None
+            header = _header_of(head)
+            if header is not False:
+                return header
             # the segments before the frame header run past what was read (an Exif thumbnail)
             more = fh.read(min(len(head), 256 * 1024 - len(head)))
             if not more:
                 return None
             head += more
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(width, height) of a JPEG or PNG file from its header (`image_header`), or None."""
+    header = image_header(path)
+    return None if header is None else (header.width, header.height)
+
+
+def _grey(path: Path, channels: int) -> FrameError:
+    return FrameError(f"{path}: a greyscale image ({channels} channel{'s' if channels > 1 else ''}); rods are "
+                      "told apart by their colour, so the frames must be colour images")
 
 
 def _plain_jpeg(buf: np.ndarray) -> bool:
@@ -266,25 +302,29 @@ class FrameSource:
             n = max(0, (n if stop is None else min(n, stop)) - start)
         return n
 
-    def check_sizes(self) -> None:
-        """A folder's frames are of one size: a frame whose JPEG or PNG header gives another than the first's
-        is refused (the headers only: other formats and videos are not checked).
+    def check_frames(self) -> None:
+        """A folder's frames are colour images of one size: a frame whose JPEG or PNG header gives another
+        size than the first's, or a greyscale image, is refused before any is decoded (the headers only:
+        other formats and videos are not checked here; `read_image` refuses a greyscale file it reads).
 
         Raises
         ------
         FrameError
-            Naming the first frame of another size, and both sizes.
+            Naming the first frame of another size, and both sizes, or the first greyscale frame.
         """
         if self._files is None:
             return
         first = None
         for n, f in self._files.items():
             try:
-                size = image_size(f)
+                header = image_header(f)
             except OSError:
                 continue  # read_image names it when the frame is read
-            if size is None:
+            if header is None:
                 continue
+            if header.channels < 3:
+                raise _grey(f, header.channels)
+            size = (header.width, header.height)
             if first is None:
                 first = (n, size)
             elif size != first[1]:

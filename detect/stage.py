@@ -322,7 +322,7 @@ def detect_experiment(frames: str | os.PathLike, *, cam: str, out: str | os.Path
     src = FrameSource(frames, frame_range=frame_range)
     if len(src) == 0 and src.kind == "images":
         raise ValueError(f"{src.path}: no frames in the range {frame_range}")
-    src.check_sizes()
+    src.check_frames()
     if method == "keypoint":
         table = _detect_keypoint(src, exp.palette, quiet=quiet, **dict(keypoint_options or {}))
     else:

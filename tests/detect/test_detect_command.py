@@ -63,6 +63,25 @@ def test_rodtrack_detect_bad_input_exits_2_and_keeps_the_file(frame_dir, tmp_pat
     assert out.read_bytes() == before
 
 
+def test_rodtrack_detect_refuses_a_greyscale_frame_before_detecting(frame_dir, tmp_path, capsys):
+    """A greyscale frame among colour ones: one line naming it, exit 2, before any frame is detected; the
+    experiment file is left as it was."""
+    out = tmp_path / "exp.h5"
+    assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(out), "--quiet"]) == 0
+    before = out.read_bytes()
+    mixed = tmp_path / "cam1"
+    mixed.mkdir()
+    for f in sorted(frame_dir.iterdir()):
+        (mixed / f.name).write_bytes(f.read_bytes())
+    last = sorted(mixed.iterdir())[-1]
+    cv2.imwrite(str(last), cv2.cvtColor(cv2.imread(str(last)), cv2.COLOR_BGR2GRAY))
+    capsys.readouterr()
+    assert main(["detect", str(mixed), "--cam", "cam1", "--out", str(out), "--force", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and last.name in err[0] and "greyscale" in err[0]
+    assert out.read_bytes() == before
+
+
 def test_corrected_detections_are_kept_unless_force(frame_dir, tmp_path):
     out = tmp_path / "exp.h5"
     detect_experiment(frame_dir, cam="cam1", out=out)

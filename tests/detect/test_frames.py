@@ -118,7 +118,7 @@ def test_read_image_names_the_bad_file(picture, tmp_path):
 
 
 def test_image_size_and_a_folder_of_mixed_sizes(picture, tmp_path):
-    """`image_size` reads a JPEG's or PNG's size from its header; `FrameSource.check_sizes` refuses a folder
+    """`image_size` reads a JPEG's or PNG's size from its header; `FrameSource.check_frames` refuses a folder
     whose frames differ in size, naming the first odd one (`rodtrack detect` and `process` check it)."""
     from detect.frames import FrameSource, image_size
 
@@ -128,8 +128,43 @@ def test_image_size_and_a_folder_of_mixed_sizes(picture, tmp_path):
     assert image_size(tmp_path / "000001.jpg") == (w, h) and image_size(tmp_path / "000002.png") == (w, h)
     (tmp_path / "000003.jpg").write_bytes((tmp_path / "000001.jpg").read_bytes()[:20])
     assert image_size(tmp_path / "000003.jpg") is None  # cut before its frame header: read_image names it
-    FrameSource(tmp_path).check_sizes()
+    FrameSource(tmp_path).check_frames()
     cv2.imwrite(str(tmp_path / "000004.jpg"), cv2.resize(picture, (w // 2, h // 2)))
     with pytest.raises(FrameError, match=f"000004.jpg: {w // 2} x {h // 2} px, frame 1 {w} x {h} px"):
-        FrameSource(tmp_path).check_sizes()
-    FrameSource(tmp_path, frame_range=(1, 4)).check_sizes()
+        FrameSource(tmp_path).check_frames()
+    FrameSource(tmp_path, frame_range=(1, 4)).check_frames()
+
+
+@pytest.mark.parametrize("name, image", [
+    ("000002.jpg", "grey"), ("000002.png", "grey"), ("000002.png", "grey alpha"),
+    ("000002.png", "rgba"), ("000002.jpg", "colour"), ("000002.png", "16 bit")])
+def test_greyscale_frames_are_refused(picture, tmp_path, name, image):
+    """A greyscale JPEG or PNG (which OpenCV would decode to three equal channels, in which no rod colour is
+    found) is refused by `read_image` and, before any frame is decoded, by `FrameSource.check_frames`,
+    naming the file; colour with alpha and 16-bit colour are read as OpenCV converts them."""
+    from detect.frames import FrameSource, image_header
+
+    cv2.imwrite(str(tmp_path / "000001.jpg"), picture)
+    opaque = np.full(picture.shape[:2], 255, np.uint8)
+    img = {"grey": picture[:, :, 1], "grey alpha": np.dstack([picture[:, :, 1], opaque]),
+           "rgba": np.dstack([picture, opaque]), "colour": picture,
+           "16 bit": picture.astype(np.uint16) * 257}[image]
+    path = tmp_path / name
+    if image == "grey alpha":  # OpenCV writes no 2-channel PNG
+        pytest.importorskip("PIL.Image").fromarray(img, "LA").save(path)
+    else:
+        assert cv2.imwrite(str(path), img)
+    header = image_header(path)
+    assert (header.width, header.height) == (picture.shape[1], picture.shape[0])
+    if image in ("grey", "grey alpha"):
+        assert header.channels == {"grey": 1, "grey alpha": 2}[image]
+        with pytest.raises(FrameError, match=f"{name}: a greyscale image"):
+            read_image(path)
+        with pytest.raises(FrameError, match=f"{name}: a greyscale image"):
+            FrameSource(tmp_path).check_frames()
+    else:
+        assert header.channels in (3, 4)
+        FrameSource(tmp_path).check_frames()
+        got = read_image(path)
+        assert got.shape == picture.shape and got.dtype == np.uint8
+        assert np.array_equal(got, cv2.imread(str(path), cv2.IMREAD_COLOR))

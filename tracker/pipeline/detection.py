@@ -235,7 +235,7 @@ def detect_camera(out: str | os.PathLike, job: DetectJob, *, workers: int = 1, p
     elapsed_before = float(state.get("elapsed_s", 0.0))
     next_frame = int(state.get("next_frame", -1))
     src = job.source
-    src.check_sizes()
+    src.check_frames()
     files = frame_files(src)
     if files is not None:
         todo: Any = [(n, p) for n, p in files if n >= next_frame]
