@@ -1,0 +1,246 @@
+"""What one image allows: the recall an ideal single-view detector could reach on the rendered benchmark frames.
+
+Issue 5 asks the colour detector (and issue 11 the keypoint detector) for a recall of 99 % (97 %) of the
+tracked rods at least half visible on rendered frames of the mixture preset, matched within 5 px of
+symmetric endpoint distance (tracker.evaluate). In those frames a quarter to a half of the rods have an end
+at another rod, under which the tip may lie; where, one image does not say: the rod's tilt out of the image
+plane sets its projected length, and the tilt is not seen. This script measures how far an *oracle* gets,
+a detector that knows far more than any detector can:
+
+- which rod every pixel shows (an owner map: the capsules of the renderer's geometry at the middle of the
+  exposure, their pixel centres, the nearest surface; `owner_map`), so every visible pixel, its rod and the
+  visible stretch of each rod along its true axis exactly;
+- each rod's projected length at sin θ = 1 (focal length × rod length / depth), exactly or with a
+  multiplicative log-normal error (a detector has it from the apparent width and the aspect ratio: 5 %
+  of a 7 px width is 0.35 px);
+- that the rods' directions are isotropic (as the benchmark's `random_states`), so that the projected length
+  ℓ = ℓ_max sin θ has the density ℓ / (ℓ_max √(ℓ_max² − ℓ²));
+- oracle A also knows the depth order: past the visible end of a rod, only nearer rods can hide its tip;
+  oracle B does not: any rod there may.
+
+A rod's tip past its visible stretch lies somewhere under the rods that cover the axis beyond it, up to
+the first pixel where the rod would show (the wall, or for A a farther rod); both oracles draw the rod's
+length from the prior truncated to what is possible, split the extension between its two ends uniformly,
+and take the guess of the two extensions that is most likely within the gate (|e₁| + |e₂| ≤ 10 px: the
+perpendicular position and the visible ends are exact); the rod is found when that guess is within the
+gate of the truth. The shipped colour detector (`detect.color`, hand palette and ``aspect``, as in
+benchmarks/detect.py) is scored on the same rods, by the same categories.
+
+The oracle ignores shadows on the wall and blur gradients, which carry some depth, and the renderer's
+defocus and motion blur, which only take information away; its owner map agrees with the renderer's
+``visible`` share to the few per cent that the script prints.
+
+Usage:  python benchmarks/detect_ceiling.py [--frames 8] [--errors 0,0.05,0.1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+from detect.color import ColorDetector  # noqa: E402
+from detect.stage import aspect_ratios  # noqa: E402
+from simulate.render import RenderOptions, _background, _check_states, _rod_geometry, random_states, render_view  # noqa: E402
+from simulate.rig import default_rig  # noqa: E402
+from tracker.config import mixture  # noqa: E402
+from tracker.evaluate import match_rods  # noqa: E402
+
+GATE = 5.0  # px, tracker.evaluate's detection gate: |e1| + |e2| <= 2 * GATE
+STEP = 0.5  # px, samples along a rod's axis
+SAMPLES = 4000  # Monte Carlo draws of a rod's length per guess
+
+
+def owner_map(geo: dict, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rod each pixel centre shows (-1: the wall), that rod's surface depth there (m), and each rod's
+    pixel centres in the image inside its silhouette, from the renderer's geometry (`_rod_geometry` without
+    motion samples: one capsule per rod)."""
+    seg, rad, dep, bulge = geo["seg"], geo["rad"], geo["depth"], geo["bulge"]
+    zbuf = np.full((height, width), np.inf)
+    owner = np.full((height, width), -1, np.int64)
+    n_inside = np.zeros(len(seg), np.int64)
+    for i in range(len(seg)):
+        a, b = seg[i, :2], seg[i, 2:]
+        r = rad[i].max() + 1
+        x0, x1 = int(max(min(a[0], b[0]) - r, 0)), int(min(max(a[0], b[0]) + r + 1, width))
+        y0, y1 = int(max(min(a[1], b[1]) - r, 0)), int(min(max(a[1], b[1]) + r + 1, height))
+        if x1 <= x0 or y1 <= y0:
+            continue
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        d = b - a
+        t = np.clip(((xx - a[0]) * d[0] + (yy - a[1]) * d[1]) / max(float(d @ d), 1e-9), 0.0, 1.0)
+        dist = np.hypot(xx - (a[0] + t * d[0]), yy - (a[1] + t * d[1]))
+        radius = rad[i, 0] + t * (rad[i, 1] - rad[i, 0])
+        inside = dist < radius
+        n_inside[i] = np.count_nonzero(inside)
+        # the renderer's depth: the axis, less the bulge of the round surface towards the camera
+        z = dep[i, 0] + t * (dep[i, 1] - dep[i, 0]) - bulge[i] * np.sqrt(np.clip(1 - (dist / radius) ** 2, 0, 1))
+        zb, ob = zbuf[y0:y1, x0:x1], owner[y0:y1, x0:x1]
+        m = inside & (z < zb)
+        zb[m] = z[m]
+        ob[m] = i
+    return owner, zbuf, n_inside
+
+
+def _reach(owner, zbuf, i, start, direction, zref, depth_known, seam) -> float:
+    """How far past `start` (px, along `direction`) rod i's tip may lie: past its own pixels (its cap) and a
+    seam of at most `seam` px of wall (which the blur of the frames closes), the stretch of other rods (with
+    the depth order: only those nearer than `zref`) up to where rod i would show; 0 when no other rod
+    follows (a free end). Leaving the image counts as hidden."""
+    h, w = owner.shape
+    q, own, other, wall = STEP, 0.0, 0.0, 0.0
+    while q < 400:
+        x, y = (int(round(v)) for v in start + direction * q)
+        if not (0 <= x < w and 0 <= y < h):
+            other = max(other, STEP)
+            break
+        o = owner[y, x]
+        if o == i and other == 0 and wall == 0:
+            own = q
+        elif o >= 0 and o != i and (not depth_known or zbuf[y, x] < zref):
+            other = q - own
+        elif o < 0 and other == 0 and q - own <= seam:
+            wall = q - own
+        else:
+            break
+        q += STEP
+    return own + other if other > 0 else 0.0
+
+
+def oracle_found(lo: float, reach1: float, reach2: float, lmax: float, hidden: tuple[float, float],
+                 rng: np.random.Generator) -> bool:
+    """Whether the oracle's best guess of the two ends' extensions lies within the gate of the truth.
+
+    lo: the visible length (px); reach1, reach2: how far past each visible end the tip may lie; lmax: the
+    projected length at sin θ = 1; hidden: the true extensions."""
+    if reach1 + reach2 <= 0:
+        return hidden[0] + hidden[1] <= 2 * GATE
+    lm = max(lmax, lo + STEP)
+    cdf = lambda x: 1.0 - np.sqrt(np.clip(1.0 - (min(x, lm) / lm) ** 2, 0.0, 1.0))  # noqa: E731
+    a, b = cdf(lo), cdf(min(lo + reach1 + reach2, lm))
+    if b - a < 1e-12:
+        ell = np.full(SAMPLES, min(lo + reach1 + reach2, lm))
+    else:
+        ell = lm * np.sqrt(1.0 - (1.0 - rng.uniform(a, b, SAMPLES)) ** 2)
+    x = ell - lo
+    lo1, hi1 = np.maximum(0.0, x - reach2), np.minimum(reach1, x)
+    x1 = lo1 + rng.uniform(0.0, 1.0, SAMPLES) * np.maximum(hi1 - lo1, 0.0)
+    x2 = x - x1
+    grid = np.arange(0.0, 400.0, 1.0)
+    best, guess = -1.0, (0.0, 0.0)
+    for g1 in grid[grid <= reach1 + 0.5]:
+        d1 = np.abs(x1 - g1)
+        near = d1 <= 2 * GATE
+        if not near.any():
+            continue
+        for g2 in grid[grid <= reach2 + 0.5]:
+            p = np.count_nonzero(near & (d1 + np.abs(x2 - g2) <= 2 * GATE))
+            if p > best:
+                best, guess = p, (g1, g2)
+    return abs(hidden[0] - guess[0]) + abs(hidden[1] - guess[1]) <= 2 * GATE
+
+
+def measure(n_frames: int, errors: list[float], seam: float) -> None:
+    exp = mixture()
+    cam = default_rig(exp)["cam1"]
+    options = RenderOptions()
+    det = ColorDetector(exp.palette, aspect=aspect_ratios(exp))
+    fx = cam.K[0, 0]
+    rng = np.random.default_rng(0)
+    rows = []  # per required rod: category, detector found, oracle A / B found per error
+    vis_diff = []
+    for k in range(n_frames):
+        # the frames of benchmarks/detect.py (seeds 100 + k), rendered as it renders them
+        states = random_states(exp, seed=100 + k)
+        image, truth = render_view(exp, states, cam, seed=100 + k, frame=k)
+        st = _check_states(exp, states)
+        still = replace(options, motion_blur=False)
+        geo = _rod_geometry(exp, st, cam, still, _background(cam, exp.box, still, 100 + k).focus)
+        owner, zbuf, n_inside = owner_map(geo, cam.height, cam.width)
+        found = set()
+        dt = det(image)
+        for c in np.unique(truth["color"]):
+            a = np.flatnonzero((truth["color"] == c) & (truth["visible"] >= 0.5))
+            b = np.flatnonzero(dt["color"] == c)
+            ia, _, _ = match_rods(np.c_[truth["x1"][a], truth["y1"][a]], np.c_[truth["x2"][a], truth["y2"][a]],
+                                  np.c_[dt["x1"][b], dt["y1"][b]], np.c_[dt["x2"][b], dt["y2"][b]], gate=GATE)
+            found |= set(a[ia].tolist())
+        n = len(st["particle"])
+        tips = geo["tips"]
+        own_px = np.bincount(owner[owner >= 0], minlength=n)
+        for i in range(n):
+            if not exp.palette[int(st["color"][i])].tracked:
+                continue
+            p1, p2 = tips[i], tips[n + i]
+            ell = float(np.linalg.norm(p2 - p1))
+            if n_inside[i] > 0:
+                vis_diff.append(own_px[i] / n_inside[i] - truth["visible"][i])
+            if truth["visible"][i] < 0.5 or ell < 2 * STEP:
+                continue
+            u = (p2 - p1) / ell
+            s = np.arange(0.0, ell + 1e-9, STEP)
+            pts = p1 + s[:, None] * u
+            xi, yi = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+            inside = (xi >= 0) & (xi < cam.width) & (yi >= 0) & (yi < cam.height)
+            vis = np.zeros(len(s), bool)
+            vis[inside] = owner[yi[inside], xi[inside]] == i
+            if not vis.any():
+                continue
+            sa, sb = float(s[vis][0]), float(s[vis][-1])
+            hidden = (sa, ell - sb)
+            z1, z2 = geo["depth"][i]
+            reach_a = (_reach(owner, zbuf, i, p1 + sa * u, -u, z1, True, seam),
+                       _reach(owner, zbuf, i, p1 + sb * u, u, z2, True, seam))
+            reach_b = (_reach(owner, zbuf, i, p1 + sa * u, -u, z1, False, seam),
+                       _reach(owner, zbuf, i, p1 + sb * u, u, z2, False, seam))
+            category = 0 if sum(reach_b) == 0 else (1 if sum(reach_a) == 0 else 2)
+            lmax0 = fx * geo["length"][i] / geo["zc"][i]
+            res = []
+            for err in errors:
+                lmax = lmax0 * float(np.exp(err * rng.standard_normal()))
+                res += [oracle_found(sb - sa, *reach_a, lmax, hidden, rng),
+                        oracle_found(sb - sa, *reach_b, lmax, hidden, rng)]
+            rows.append((category, i in found, *res))
+    r = np.array(rows, float)
+    cat, got = r[:, 0], r[:, 1].astype(bool)
+    vd = np.array(vis_diff)
+    print(f"# {n_frames} rendered frames of benchmarks/detect.py (mixture preset, cam1, seeds 100-{99 + n_frames}); "
+          f"{len(r)} required rods (tracked, visible >= 0.5)")
+    print(f"# the owner map's visible share of the tracked rods against the renderer's: median difference "
+          f"{np.median(vd):+.3f}, |difference| 90th percentile {np.percentile(np.abs(vd), 90):.3f}")
+    print()
+    print("| error of the projected length at sin θ = 1 | oracle A: depth order known | oracle B: not known | "
+          "shipped colour detector |")
+    print("| ---: | ---: | ---: | ---: |")
+    for j, err in enumerate(errors):
+        print(f"| {100 * err:.0f} % | {r[:, 2 + 2 * j].mean():.3f} | {r[:, 3 + 2 * j].mean():.3f} | {got.mean():.3f} |")
+    print()
+    print(f"| rods | share | detector | oracle A | oracle B (both at {100 * errors[-1]:.0f} % length error) |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for name, m in (("both ends free (no other rod past either)", cat == 0),
+                    ("an end at another rod, lying on it (depth order)", cat == 1),
+                    ("an end at a nearer rod (the tip may be under it)", cat == 2)):
+        print(f"| {name} | {m.mean():.3f} | {got[m].mean():.3f} | {r[m, -2].mean():.3f} | {r[m, -1].mean():.3f} |")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=8, help="rendered frames (those of benchmarks/detect.py)")
+    ap.add_argument("--errors", default="0,0.05,0.1",
+                    help="relative errors (log-normal sigma) of the projected length at sin θ = 1, comma-separated")
+    ap.add_argument("--seam", type=float, default=2.0,
+                    help="px of wall between a rod's end and another rod that count as contact (the frames' blur)")
+    args = ap.parse_args(argv)
+    measure(args.frames, [float(v) for v in args.errors.split(",")], args.seam)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
