@@ -147,31 +147,51 @@ def oracle_found(lo: float, reach1: float, reach2: float, lmax: float, hidden: t
     return abs(hidden[0] - guess[0]) + abs(hidden[1] - guess[1]) <= 2 * GATE
 
 
-def measure(n_frames: int, errors: list[float], seam: float) -> None:
+def benchmark_scenes(n_frames: int):
+    """The rendered frames of benchmarks/detect.py (seeds 100 + k, cam1, default looks)."""
     exp = mixture()
     cam = default_rig(exp)["cam1"]
-    options = RenderOptions()
-    det = ColorDetector(exp.palette, aspect=aspect_ratios(exp))
-    fx = cam.K[0, 0]
-    rng = np.random.default_rng(0)
-    rows = []  # per required rod: category, detector found, oracle A / B found per error
-    vis_diff = []
     for k in range(n_frames):
-        # the frames of benchmarks/detect.py (seeds 100 + k), rendered as it renders them
-        states = random_states(exp, seed=100 + k)
-        image, truth = render_view(exp, states, cam, seed=100 + k, frame=k)
+        yield exp, random_states(exp, seed=100 + k), cam, RenderOptions(), 100 + k, k
+
+
+def keypoint_scenes(n_frames: int):
+    """The held-out frames of the keypoint tests (the "test" stream of seed 2024: 25-100 % of the rods,
+    either camera, varied looks), as `detect.keypoint.data.render_frames` renders them."""
+    from detect.keypoint.data import render_seed, training_scene
+
+    for k in range(n_frames):
+        seed = render_seed(2024, k, "test")
+        yield (*training_scene(mixture(), seed), seed, 0)
+
+
+def _found(truth, dt) -> set[int]:
+    found = set()
+    for c in np.unique(truth["color"]):
+        a = np.flatnonzero((truth["color"] == c) & (truth["visible"] >= 0.5))
+        b = np.flatnonzero(dt["color"] == c)
+        ia, _, _ = match_rods(np.c_[truth["x1"][a], truth["y1"][a]], np.c_[truth["x2"][a], truth["y2"][a]],
+                              np.c_[dt["x1"][b], dt["y1"][b]], np.c_[dt["x2"][b], dt["y2"][b]], gate=GATE)
+        found |= set(a[ia].tolist())
+    return found
+
+
+def measure(name: str, scenes, detectors: dict, errors: list[float], seam: float) -> None:
+    """Print the oracles' recall against the detectors' (`detectors`: name -> callable(experiment, image)
+    giving a detection Table), overall and by how the rods' ends meet other rods."""
+    rng = np.random.default_rng(0)
+    rows = []  # per required rod: category, each detector found, oracle A / B found per error
+    vis_diff = []
+    n_frames = 0
+    for exp, states, cam, options, seed, frame in scenes:
+        n_frames += 1
+        image, truth = render_view(exp, states, cam, seed=seed, frame=frame, options=options)
+        found = [_found(truth, det(exp, image)) for det in detectors.values()]
         st = _check_states(exp, states)
         still = replace(options, motion_blur=False)
-        geo = _rod_geometry(exp, st, cam, still, _background(cam, exp.box, still, 100 + k).focus)
+        geo = _rod_geometry(exp, st, cam, still, _background(cam, exp.box, still, seed).focus)
         owner, zbuf, n_inside = owner_map(geo, cam.height, cam.width)
-        found = set()
-        dt = det(image)
-        for c in np.unique(truth["color"]):
-            a = np.flatnonzero((truth["color"] == c) & (truth["visible"] >= 0.5))
-            b = np.flatnonzero(dt["color"] == c)
-            ia, _, _ = match_rods(np.c_[truth["x1"][a], truth["y1"][a]], np.c_[truth["x2"][a], truth["y2"][a]],
-                                  np.c_[dt["x1"][b], dt["y1"][b]], np.c_[dt["x2"][b], dt["y2"][b]], gate=GATE)
-            found |= set(a[ia].tolist())
+        fx = cam.K[0, 0]
         n = len(st["particle"])
         tips = geo["tips"]
         own_px = np.bincount(owner[owner >= 0], minlength=n)
@@ -207,27 +227,47 @@ def measure(n_frames: int, errors: list[float], seam: float) -> None:
                 lmax = lmax0 * float(np.exp(err * rng.standard_normal()))
                 res += [oracle_found(sb - sa, *reach_a, lmax, hidden, rng),
                         oracle_found(sb - sa, *reach_b, lmax, hidden, rng)]
-            rows.append((category, i in found, *res))
+            rows.append((category, *(i in f for f in found), *res))
     r = np.array(rows, float)
-    cat, got = r[:, 0], r[:, 1].astype(bool)
+    cat, nd = r[:, 0], len(detectors)
+    got = r[:, 1:1 + nd]
+    orc = r[:, 1 + nd:]
     vd = np.array(vis_diff)
-    print(f"# {n_frames} rendered frames of benchmarks/detect.py (mixture preset, cam1, seeds 100-{99 + n_frames}); "
-          f"{len(r)} required rods (tracked, visible >= 0.5)")
-    print(f"# the owner map's visible share of the tracked rods against the renderer's: median difference "
+    print(f"## {name}: {n_frames} frames, {len(r)} required rods (tracked, visible >= 0.5)")
+    print(f"the owner map's visible share of the tracked rods against the renderer's: median difference "
           f"{np.median(vd):+.3f}, |difference| 90th percentile {np.percentile(np.abs(vd), 90):.3f}")
     print()
     print("| error of the projected length at sin θ = 1 | oracle A: depth order known | oracle B: not known | "
-          "shipped colour detector |")
-    print("| ---: | ---: | ---: | ---: |")
+          + " | ".join(detectors) + " |")
+    print("| ---: | ---: | ---: |" + " ---: |" * nd)
     for j, err in enumerate(errors):
-        print(f"| {100 * err:.0f} % | {r[:, 2 + 2 * j].mean():.3f} | {r[:, 3 + 2 * j].mean():.3f} | {got.mean():.3f} |")
+        print(f"| {100 * err:.0f} % | {orc[:, 2 * j].mean():.3f} | {orc[:, 2 * j + 1].mean():.3f} | "
+              + " | ".join(f"{v:.3f}" for v in got.mean(axis=0)) + " |")
     print()
-    print(f"| rods | share | detector | oracle A | oracle B (both at {100 * errors[-1]:.0f} % length error) |")
-    print("| --- | ---: | ---: | ---: | ---: |")
-    for name, m in (("both ends free (no other rod past either)", cat == 0),
-                    ("an end at another rod, lying on it (depth order)", cat == 1),
-                    ("an end at a nearer rod (the tip may be under it)", cat == 2)):
-        print(f"| {name} | {m.mean():.3f} | {got[m].mean():.3f} | {r[m, -2].mean():.3f} | {r[m, -1].mean():.3f} |")
+    print("| rods | share | " + " | ".join(detectors) +
+          f" | oracle A | oracle B (both at {100 * errors[-1]:.0f} % length error) |")
+    print("| --- | ---: |" + " ---: |" * nd + " ---: | ---: |")
+    for label, m in (("both ends free (no other rod past either)", cat == 0),
+                     ("an end at another rod, lying on it (depth order)", cat == 1),
+                     ("an end at a nearer rod (the tip may be under it)", cat == 2)):
+        print(f"| {label} | {m.mean():.3f} | " + " | ".join(f"{v:.3f}" for v in got[m].mean(axis=0))
+              + f" | {orc[m, -2].mean():.3f} | {orc[m, -1].mean():.3f} |")
+    print()
+
+
+def _color(exp, image):
+    return ColorDetector(exp.palette, aspect=aspect_ratios(exp))(image)
+
+
+_MODEL: list = []
+
+
+def _keypoint(exp, image):
+    from detect.keypoint import detect_rods_keypoint, load_model
+
+    if not _MODEL:
+        _MODEL.append(load_model())
+    return detect_rods_keypoint(image, palette=exp.palette, model=_MODEL[0], device="cpu")
 
 
 def main(argv=None) -> int:
@@ -237,8 +277,22 @@ def main(argv=None) -> int:
                     help="relative errors (log-normal sigma) of the projected length at sin θ = 1, comma-separated")
     ap.add_argument("--seam", type=float, default=2.0,
                     help="px of wall between a rod's end and another rod that count as contact (the frames' blur)")
+    ap.add_argument("--keypoint-frames", type=int, default=0,
+                    help="also the keypoint tests' held-out frames (needs torch for the keypoint column)")
     args = ap.parse_args(argv)
-    measure(args.frames, [float(v) for v in args.errors.split(",")], args.seam)
+    errors = [float(v) for v in args.errors.split(",")]
+    measure("rendered frames of benchmarks/detect.py (mixture preset, cam1, seeds 100 + k)",
+            benchmark_scenes(args.frames), {"colour detector": _color}, errors, args.seam)
+    if args.keypoint_frames:
+        dets = {"colour detector": _color}
+        try:
+            import torch  # noqa: F401
+
+            dets["keypoint model (shipped)"] = _keypoint
+        except ImportError:
+            print("(torch is not installed: no keypoint column)")
+        measure("held-out frames of the keypoint tests (seed 2024, test stream)", keypoint_scenes(args.keypoint_frames),
+                dets, errors, args.seam)
     return 0
 
 

@@ -44,6 +44,7 @@ __all__ = [
     "read_frame_folder",
     "render_frames",
     "render_seed",
+    "training_scene",
 ]
 
 STRIDE = 4  # = model.STRIDE (kept here so that data preparation needs no torch)
@@ -194,13 +195,19 @@ def _varied_options(rng: np.random.Generator):
     return dataclasses.replace(base, **change)
 
 
-def _render_one(task: tuple[str, int, int]) -> dict[str, Any]:
-    """Render training frame `index` (worker entry point; arguments JSON + ints so that it pickles cheaply)."""
-    from simulate.render import random_states, render_view
+def training_scene(experiment: Experiment, seed: int):
+    """The scene of the training frame with renderer seed `seed` (`render_seed`): the experiment with its
+    share of the rods (all in 40 % of the frames, else 25–100 %), the rod states, the camera (either of the
+    default rig) and the render options; `render_frames` renders it with ``render_view(..., seed=seed,
+    frame=0)``.
+
+    Returns
+    -------
+    (Experiment, Table, Camera, RenderOptions)
+    """
+    from simulate.render import random_states
     from simulate.rig import default_rig
 
-    exp_json, seed, index = task
-    experiment = Experiment.from_json(exp_json)
     rng = np.random.default_rng(seed)
     frac = 1.0 if rng.random() < 0.4 else rng.uniform(0.25, 1.0)
     exp_n = experiment.with_counts(max(1, int(round(frac * experiment.n_rods))))
@@ -209,7 +216,15 @@ def _render_one(task: tuple[str, int, int]) -> dict[str, Any]:
     speed = float(rng.uniform(0.0, 0.15))
     spin = float(rng.uniform(0.0, 60.0))
     states = random_states(exp_n, frames=1, seed=int(rng.integers(0, 2**31)), speed=speed, spin=spin)
-    options = _varied_options(rng)
+    return exp_n, states, camera, _varied_options(rng)
+
+
+def _render_one(task: tuple[str, int, int]) -> dict[str, Any]:
+    """Render training frame `index` (worker entry point; arguments JSON + ints so that it pickles cheaply)."""
+    from simulate.render import render_view
+
+    exp_json, seed, index = task
+    exp_n, states, camera, options = training_scene(Experiment.from_json(exp_json), seed)
     image, truth = render_view(exp_n, states, camera, seed=seed, frame=0, options=options)
     order = np.argsort(states["particle"])
     torder = np.argsort(truth["particle"])

@@ -146,6 +146,22 @@ def test_end_visibility_uses_depth():
     assert far[0, 0] == 1
 
 
+def test_training_scene_is_the_scene_render_frames_renders():
+    """`training_scene` gives the experiment, states, camera and looks of a training frame: rendered with its
+    seed, they are the frame `render_frames` gives (benchmarks/detect_ceiling.py takes the scenes from it)."""
+    from detect.keypoint.data import render_frames, render_seed, training_scene
+    from simulate.render import render_view
+    from tracker.config import mixture
+
+    exp = mixture().with_counts(48)
+    seed = render_seed(7, 0, "test")
+    exp_n, states, camera, options = training_scene(exp, seed)
+    image, truth = render_view(exp_n, states, camera, seed=seed, frame=0, options=options)
+    frame = render_frames(exp, frames=1, seed=7, split="test")[0]
+    assert np.array_equal(frame.image, image)
+    assert len(truth) == exp_n.n_rods <= exp.n_rods
+
+
 def test_remove_duplicates_keeps_the_better_of_two_near_copies():
     p1 = np.array([[0.0, 0.0], [50.5, 0.0], [0.0, 30.0]])
     p2 = np.array([[50.0, 0.0], [0.5, 0.0], [50.0, 30.0]])
