@@ -24,6 +24,9 @@ WIDTH_STEP = 1.0
 #: Least chromaticity difference (channel shares) between a rod colour and the wall for the chromaticity
 #: share of `_coverage`; below it the share on the line between the two colours is used.
 CHROMA_MIN = 0.02
+#: Least samples (1 px apart) of a rod's class past the objects its end stops at that make a far piece of it
+#: (`hidden_ends`).
+FAR_OWN = 3
 
 # --------------------------------------------------------------------------------------------------------
 # pixel classification
@@ -2255,21 +2258,25 @@ def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin
             both = both and ok and labels[min(max(py, 0), h - 1), min(max(px, 0), w - 1)] == occluder
         move = move0[i] and not both
         runs[i] = run if (move and run >= 2) else 0.0
-        # a piece of the rod's class past the objects
-        stop_full = nt
+        # a piece of the rod's class past the objects: from the occluder on, the samples of its class up to
+        # the wall (two samples of background in a row), single background samples and other classes (the
+        # blend of the rod's edge with the occluder) between them; at least FAR_OWN of them
+        own_count = 0
+        last_own = -1
+        bg_run = 0
         for j in range(first, nt):
-            if not other[j]:
-                stop_full = j
-                break
-        own_start = lv[min(stop_full, nt - 1)] == li or lv[min(stop_full + 1, nt - 1)] == li
-        far_stop = nt
-        for j in range(stop_full + 1, nt):
-            if lv[j] != li:
-                far_stop = j
-                break
-        far = started and move and own_start and stop_full < nt - 2 and far_stop - stop_full >= 3 and \
-            far_stop < nt
-        fars[i] = ts[min(far_stop, nt - 1)] - 0.5 if far else 0.0
+            if lv[j] == li:
+                own_count += 1
+                last_own = j
+                bg_run = 0
+            elif lv[j] == 0:
+                bg_run += 1
+                if bg_run >= 2:
+                    break
+            else:
+                bg_run = 0
+        far = started and move and own_count >= FAR_OWN and last_own + 1 < nt
+        fars[i] = ts[last_own + 1] - 0.5 if far else 0.0
         conts[i] = 0.0
         if not (cont and started and move and run >= 2 and stop < nt):
             continue

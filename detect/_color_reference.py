@@ -14,6 +14,8 @@ from scipy import ndimage
 
 #: How far past a rod's silhouette end (beyond half its width, px) an end is checked to be free.
 TOUT_PX = 5.0
+#: `_color_kernels.FAR_OWN`.
+FAR_OWN = 3
 #: `_color_kernels.WIDTH_PROFILES`, `_color_kernels.WIDTH_STEP`, `_color_kernels.CHROMA_MIN`.
 WIDTH_PROFILES = 9
 WIDTH_STEP = 1.0
@@ -925,16 +927,17 @@ def hidden_ends(e, v, u, q1, d, lab, reach, width, move0, labels, image, ts, lin
     runs = np.where(move & (run >= 2), run, 0.0)
     # more of the rod on the far side of the occluder (a piece too short to be fitted and joined): the
     # end goes to the far piece's end
-    other = (lv != 0) & (lv != lab[:, None])
-    gap_full = np.where(np.arange(len(ts))[None, :] >= first[:, None], ~other, False)
-    stop_full = np.where(gap_full.any(axis=1), np.argmax(gap_full, axis=1), len(ts))
-    own = lv == lab[:, None]
-    after_own = np.where(np.arange(len(ts))[None, :] >= stop_full[:, None] + 1, ~own, False)
-    own_start = own[np.arange(m), np.minimum(stop_full, len(ts) - 1)] | \
-        own[np.arange(m), np.minimum(stop_full + 1, len(ts) - 1)]
-    far_stop = np.where(after_own.any(axis=1), np.argmax(after_own, axis=1), len(ts))
-    far = started & move & own_start & (stop_full < len(ts) - 2) & (far_stop - stop_full >= 3) & \
-        (far_stop < len(ts))
+    idx = np.arange(len(ts))[None, :]
+    own = (lv == lab[:, None]) & (idx >= first[:, None])
+    # the wall: the first of two background samples in a row from the occluder on
+    bg = (lv == 0) & (idx >= first[:, None])
+    wall2 = bg[:, :-1] & bg[:, 1:]
+    wall_at = np.where(wall2.any(axis=1), np.argmax(wall2, axis=1), len(ts))
+    own &= idx < wall_at[:, None]
+    own_count = own.sum(axis=1)
+    last_own = np.where(own.any(axis=1), len(ts) - 1 - np.argmax(own[:, ::-1], axis=1), -1)
+    far = started & move & (own_count >= FAR_OWN) & (last_own + 1 < len(ts))
+    far_stop = last_own + 1
     fars = np.where(far, ts[np.minimum(far_stop, len(ts) - 1)] - 0.5, 0.0)
     conts = np.zeros(m)
     if cont:

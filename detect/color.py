@@ -451,7 +451,7 @@ class ColorDetector:
                 free = ((out[:, 7].astype(np.int64) & 6) == 6) & (a > 0)
                 ratio = np.linalg.norm(q2 - q1, axis=1)[free] / span[free]
                 k = float(np.clip(_median(ratio) / MEDIAN_SIN, 0.7, 1.2)) if len(ratio) >= 8 else 1.0
-                limit = np.where(a > 0, k * span, np.inf)
+                limit = np.where(a > 0, k * a * np.maximum(width, w_exp), np.inf)
             if max_len is not None:
                 limit = np.minimum(limit, 1.12 * max_len)
             lengths = None

@@ -671,6 +671,41 @@ def test_hidden_ends_kernel_matches_reference_on_drawn_ends(monkeypatch):
     assert abs(ends[220] - 107.5) < 1.0  # its silhouette's end on top of the blue rod (95.5 before `_own_run`)
 
 
+@pytest.mark.parametrize("piece, far", [
+    ("wall, blend, 7 own, occluder, 3 own", 33.0),  # the rod's edge blended with the occluder: still its piece
+    ("2 own", 0.0),  # too few samples of its class
+    ("wall gap, 7 own", 0.0),  # two samples of wall: another rod beyond bare wall
+])
+def test_far_piece_past_an_occluder(piece, far):
+    """A rod (class 1) ends at x = 50.2 under an occluder (class 9, x = 51-70): the piece of its class beyond
+    is found across a sample of wall and a blend of another class, and other classes within it; not when
+    it has fewer than FAR_OWN samples or lies past two samples of wall (kernel and reference alike)."""
+    labels = np.zeros((40, 120), np.uint8)
+    labels[17:24, 10:51] = 1
+    labels[:, 51:71] = 9
+    row = labels[17:24]
+    if piece.startswith("wall, blend"):
+        row[:, 72] = 7
+        row[:, 73:80] = 1
+        row[:, 80] = 9
+        row[:, 81:84] = 1
+    elif piece == "2 own":
+        row[:, 72:74] = 1
+    else:
+        row[:, 73:80] = 1
+    e = np.array([[50.2, 20.0]])
+    u = np.array([[1.0, 0.0]])
+    q1 = np.array([[10.0, 20.0]])
+    args = (e, u, u, q1, e - q1, np.array([1]), np.array([22.0]), np.array([7.0]), np.array([True]), labels,
+            np.zeros((40, 120, 3), np.uint8), np.arange(0.5, 48.0, 1.0), np.linspace(0.1, 0.9, 17), False,
+            False, 0.0, 3, False, 0.25, 60.0)
+    out = tuple(np.zeros(1) for _ in range(3))
+    K.hidden_ends(*args, *out)
+    ref = R.hidden_ends(*args)
+    assert out[1][0] == ref[1][0] == far
+    assert out[0][0] == ref[0][0] == 20.0  # the occluder's run
+
+
 def test_hidden_ends_kernel_matches_reference_on_rendered_frames(monkeypatch, mixture_frames):
     """The same on two rendered mixture frames (aspect ratios known: no chain, no continuation)."""
     from detect.color import ColorDetector
