@@ -82,6 +82,12 @@ GLARE_GAP = 2.5
 GLARE_COVER = 0.5
 #: Longest component decomposed, in longest rods (a longer one is clutter and gives no rods).
 EXTENT = 5.0
+#: A rod seen nearly end-on, shorter than `min_length` or 1.5 widths, is reported when it is a solid blob of its
+#: colour with two free ends: width within COMPACT_WIDTH times its colour's expected width, score at least
+#: COMPACT_SCORE, at least COMPACT_AREA expected widths squared of pixels (a disc holds 0.79).
+COMPACT_WIDTH = 1.25
+COMPACT_SCORE = 0.8
+COMPACT_AREA = 0.7
 #: Columns of the table `detect_rods` returns.
 COLUMNS = ("color", "x1", "y1", "x2", "y2", "width", "score")
 
@@ -150,7 +156,8 @@ class ColorDetector:
         black rods occlude). Learned colour models and geometry (`detect.palette_learn`) are used when
         present.
     min_length : float
-        Shortest rod reported, px (tip to tip).
+        Shortest rod reported, px (tip to tip); a rod seen nearly end-on, a solid blob of its colour's width
+        with two free ends, is reported however short (`COMPACT_WIDTH`).
     max_length : float, optional
         Longest rod, px: a piece longer than 1.12 × this is cut in two. Default: the palette's learned
         ``geometry.max_length_px``, else no limit.
@@ -492,6 +499,10 @@ class ColorDetector:
         score = support * np.exp(-0.5 * (ratio / 0.5) ** 2)
         ok = (length >= self.min_length) & (length >= 1.5 * width) & (score >= self.min_score)
         ok &= (npix >= 0.3 * length * np.minimum(width, w_exp))
+        # a rod seen nearly end-on (shorter than the limits above): a solid blob of its colour with two free
+        # ends, of its colour's width (its tips lie within a width of each other)
+        ok |= ((flags & 6) == 6) & (np.abs(ratio) < np.log(COMPACT_WIDTH)) & (score >= COMPACT_SCORE) & \
+            (npix >= COMPACT_AREA * w_exp ** 2) & (width >= 3.0)
         if self.roi is not None and len(ok):
             ok &= _inside(self.roi, (q1 + q2) / 2)
         # the reported width: profiles that read a rod's shaded edges and stop at its neighbours

@@ -147,6 +147,29 @@ def test_dedicated_scene(name, exp, detector):
     assert err.max() <= tol
 
 
+def test_a_rod_seen_end_on_is_reported(exp, detector):
+    """A rod pointing nearly along the line of sight shows a blob of its colour shorter than 1.5 widths (and
+    than `min_length`): it is reported, within the gate of its tips; a long rod beside it as before."""
+    from simulate.render import render_view
+    from simulate.rig import default_rig
+
+    cam = default_rig(exp)["cam1"]
+    ray = -cam.center / np.linalg.norm(cam.center)  # towards the box centre, where the blob lies
+    side = np.cross(ray, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    tilt = np.radians(6.0)
+    states = {"particle": np.arange(2), "rodtype": np.array([1, 1]), "color": np.array([2, 0]),
+              "center": np.array([[0.0, 0.0, 0.0], [12.0, 0.0, 0.0]]) * 1e-3,
+              "axis": np.array([np.cos(tilt) * ray + np.sin(tilt) * side, [0.0, 0.0, 1.0]])}
+    image, truth = render_view(exp, states, cam, seed=3, frame=0)
+    blob = float(np.hypot(truth["x2"][0] - truth["x1"][0], truth["y2"][0] - truth["y1"][0]))
+    assert blob < 12.0
+    det = detector(image)
+    assert len(det) == 2
+    err = _matched(truth, det, [0, 2])
+    assert len(err) == 2 and err.max() <= 2.5
+
+
 # ---- API --------------------------------------------------------------------------------------------------
 def test_detect_rods_doc_example_and_columns():
     import cv2
