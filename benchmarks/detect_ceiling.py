@@ -2,35 +2,37 @@
 
 Issue 5 asks the colour detector (and issue 11 the keypoint detector) for a recall of 99 % (97 %) of the
 tracked rods at least half visible on rendered frames of the mixture preset, matched within 5 px of
-symmetric endpoint distance (tracker.evaluate). In those frames a quarter to a half of the rods have an end
-at another rod, under which the tip may lie; where, one image does not say: the rod's tilt out of the image
-plane sets its projected length, and the tilt is not seen. This script measures how far an *oracle* gets,
-a detector that knows far more than any detector can:
+symmetric endpoint distance (tracker.evaluate). In those frames about half of the rods have an end at
+another rod, under which the tip may lie; how far under, one image does not say: the rod's tilt out of the
+image plane sets its projected length, and the tilt is not seen. This script measures how far an *oracle*
+gets, a detector that knows far more than any detector can:
 
 - which rod every pixel shows (an owner map: the capsules of the renderer's geometry at the middle of the
   exposure, their pixel centres, the nearest surface; `owner_map`), so every visible pixel, its rod and the
   visible stretch of each rod along its true axis exactly;
-- each rod's projected length at sin θ = 1 (focal length × rod length / depth), exactly or with a
-  multiplicative log-normal error (a detector has it from the apparent width and the aspect ratio: 5 %
-  of a 7 px width is 0.35 px);
+- each rod's longest projected length over its directions, its "sin θ = 1" (`longest_projection`, through
+  the camera's full model), exactly or with a multiplicative log-normal error (a detector has it from the
+  apparent width and the aspect ratio: 5 % of a 7 px width is 0.35 px);
 - that the rods' directions are isotropic (as the benchmark's `random_states`), so that the projected length
-  ℓ = ℓ_max sin θ has the density ℓ / (ℓ_max √(ℓ_max² − ℓ²));
-- oracle A also knows the depth order: past the visible end of a rod, only nearer rods can hide its tip;
-  oracle B does not: any rod there may.
+  ℓ = ℓ_max sin θ has about the density ℓ / (ℓ_max √(ℓ_max² − ℓ²));
+- oracle A also knows the depth order at every junction: past the visible end of a rod, only nearer rods can
+  hide its tip (one image shows the order where a rod's silhouette is cut or round, with blur and contrast
+  permitting: a real detector lies between B and A there); oracle B does not: any rod there may.
 
 A rod's tip past its visible stretch lies somewhere under the rods that cover the axis beyond it, up to
-the first pixel where the rod would show (the wall, or for A a farther rod); both oracles draw the rod's
-length from the prior truncated to what is possible, split the extension between its two ends uniformly,
-and take the guess of the two extensions that is most likely within the gate (|e₁| + |e₂| ≤ 10 px: the
-perpendicular position and the visible ends are exact); the rod is found when that guess is within the
-gate of the truth. The shipped colour detector (`detect.color`, hand palette and ``aspect``, as in
-benchmarks/detect.py) is scored on the same rods, by the same categories.
+the first pixel where the rod would show (the wall, or for A a farther rod; past the image's edge, anywhere);
+both oracles weigh the extensions of the two ends by the length prior truncated to what is possible
+(uniform over the splits of a length between the ends) and take the guess of the two extensions that is most
+likely within the gate (|e₁| + |e₂| ≤ 10 px: the perpendicular position and the visible ends are exact); the
+rod is found when that guess is within the gate of the truth. The shipped colour detector (`detect.color`,
+hand palette and ``aspect``, as in benchmarks/detect.py) is scored on the same rods, by the same categories.
 
-The oracle ignores shadows on the wall and blur gradients, which carry some depth, and the renderer's
-defocus and motion blur, which only take information away; its owner map agrees with the renderer's
-``visible`` share to the few per cent that the script prints.
+The oracle leaves out what else carries depth in the frames (the shadows on the wall, and defocus, which
+grows with the distance from the focal plane) and the blur that merges neighbouring rods, which takes
+information away. Its owner map's visible share of each rod is compared with the renderer's in the output
+(the renderer also counts the silhouette outside the image).
 
-Usage:  python benchmarks/detect_ceiling.py [--frames 8] [--errors 0,0.05,0.1]
+Usage:  python benchmarks/detect_ceiling.py [--frames 8] [--errors 0,0.05,0.1] [--seam 2] [--keypoint-frames N]
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ from tracker.evaluate import match_rods  # noqa: E402
 GATE = 5.0  # px, tracker.evaluate's detection gate: |e1| + |e2| <= 2 * GATE
 STEP = 0.5  # px, samples along a rod's axis
 SAMPLES = 4000  # Monte Carlo draws of a rod's length per guess
+OUTSIDE = 400.0  # px: how far a tip past the image's edge may lie (the length prior limits it)
+DIRECTIONS = 400  # directions a rod's longest projected length is searched over
 
 
 def owner_map(geo: dict, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -89,6 +93,19 @@ def owner_map(geo: dict, height: int, width: int) -> tuple[np.ndarray, np.ndarra
     return owner, zbuf, n_inside
 
 
+def longest_projection(cam, center: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """The longest projected length (px) of each rod (centre (N, 3) m, length (N,) m) over its directions
+    (DIRECTIONS of them, evenly spread over a half sphere), through the camera's full model: its sin θ = 1."""
+    k = np.arange(DIRECTIONS) + 0.5
+    z = k / DIRECTIONS  # a Fibonacci half sphere
+    phi = np.pi * (1 + 5 ** 0.5) * k
+    e = np.c_[np.sqrt(1 - z ** 2) * np.cos(phi), np.sqrt(1 - z ** 2) * np.sin(phi), z]
+    half = (length / 2)[:, None, None] * e[None]
+    ends = np.concatenate([(center[:, None] - half).reshape(-1, 3), (center[:, None] + half).reshape(-1, 3)])
+    px = cam.project(ends).reshape(2, len(center), DIRECTIONS, 2)
+    return np.nanmax(np.linalg.norm(px[1] - px[0], axis=2), axis=1)
+
+
 def _reach(owner, zbuf, i, start, direction, zref, depth_known, seam) -> float:
     """How far past `start` (px, along `direction`) rod i's tip may lie: past its own pixels (its cap) and a
     seam of at most `seam` px of wall (which the blur of the frames closes), the stretch of other rods (with
@@ -99,7 +116,7 @@ def _reach(owner, zbuf, i, start, direction, zref, depth_known, seam) -> float:
     while q < 400:
         x, y = (int(round(v)) for v in start + direction * q)
         if not (0 <= x < w and 0 <= y < h):
-            other = max(other, STEP)
+            other = OUTSIDE  # the rod may go on anywhere out of the image
             break
         o = owner[y, x]
         if o == i and other == 0 and wall == 0:
@@ -133,6 +150,8 @@ def oracle_found(lo: float, reach1: float, reach2: float, lmax: float, hidden: t
     lo1, hi1 = np.maximum(0.0, x - reach2), np.minimum(reach1, x)
     x1 = lo1 + rng.uniform(0.0, 1.0, SAMPLES) * np.maximum(hi1 - lo1, 0.0)
     x2 = x - x1
+    # the extensions are uniform over the split of each length: a length weighs as much as it has splits
+    weight = np.maximum(hi1 - lo1, 0.0) if reach1 > 0 and reach2 > 0 else np.ones(SAMPLES)
     grid = np.arange(0.0, 400.0, 1.0)
     best, guess = -1.0, (0.0, 0.0)
     for g1 in grid[grid <= reach1 + 0.5]:
@@ -141,7 +160,7 @@ def oracle_found(lo: float, reach1: float, reach2: float, lmax: float, hidden: t
         if not near.any():
             continue
         for g2 in grid[grid <= reach2 + 0.5]:
-            p = np.count_nonzero(near & (d1 + np.abs(x2 - g2) <= 2 * GATE))
+            p = float(weight[near & (d1 + np.abs(x2 - g2) <= 2 * GATE)].sum())
             if p > best:
                 best, guess = p, (g1, g2)
     return abs(hidden[0] - guess[0]) + abs(hidden[1] - guess[1]) <= 2 * GATE
@@ -191,8 +210,8 @@ def measure(name: str, scenes, detectors: dict, errors: list[float], seam: float
         still = replace(options, motion_blur=False)
         geo = _rod_geometry(exp, st, cam, still, _background(cam, exp.box, still, seed).focus)
         owner, zbuf, n_inside = owner_map(geo, cam.height, cam.width)
-        fx = cam.K[0, 0]
         n = len(st["particle"])
+        lmax_all = longest_projection(cam, st["center"], geo["length"])
         tips = geo["tips"]
         own_px = np.bincount(owner[owner >= 0], minlength=n)
         for i in range(n):
@@ -202,7 +221,12 @@ def measure(name: str, scenes, detectors: dict, errors: list[float], seam: float
             ell = float(np.linalg.norm(p2 - p1))
             if n_inside[i] > 0:
                 vis_diff.append(own_px[i] / n_inside[i] - truth["visible"][i])
-            if truth["visible"][i] < 0.5 or ell < 2 * STEP:
+            if truth["visible"][i] < 0.5:
+                continue
+            if ell < 2 * STEP:  # end on: the oracle sees its blob
+                c = np.round((p1 + p2) / 2).astype(int)
+                seen = 0 <= c[0] < cam.width and 0 <= c[1] < cam.height and owner[c[1], c[0]] == i
+                rows.append((0, *(i in f for f in found), *([seen] * 2 * len(errors))))
                 continue
             u = (p2 - p1) / ell
             s = np.arange(0.0, ell + 1e-9, STEP)
@@ -211,7 +235,8 @@ def measure(name: str, scenes, detectors: dict, errors: list[float], seam: float
             inside = (xi >= 0) & (xi < cam.width) & (yi >= 0) & (yi < cam.height)
             vis = np.zeros(len(s), bool)
             vis[inside] = owner[yi[inside], xi[inside]] == i
-            if not vis.any():
+            if not vis.any():  # the renderer counts its silhouette visible, but not one axis pixel shows it
+                rows.append((2, *(i in f for f in found), *([False] * 2 * len(errors))))
                 continue
             sa, sb = float(s[vis][0]), float(s[vis][-1])
             hidden = (sa, ell - sb)
@@ -221,13 +246,16 @@ def measure(name: str, scenes, detectors: dict, errors: list[float], seam: float
             reach_b = (_reach(owner, zbuf, i, p1 + sa * u, -u, z1, False, seam),
                        _reach(owner, zbuf, i, p1 + sb * u, u, z2, False, seam))
             category = 0 if sum(reach_b) == 0 else (1 if sum(reach_a) == 0 else 2)
-            lmax0 = fx * geo["length"][i] / geo["zc"][i]
+            lmax0 = lmax_all[i]
             res = []
             for err in errors:
                 lmax = lmax0 * float(np.exp(err * rng.standard_normal()))
                 res += [oracle_found(sb - sa, *reach_a, lmax, hidden, rng),
                         oracle_found(sb - sa, *reach_b, lmax, hidden, rng)]
             rows.append((category, *(i in f for f in found), *res))
+    if not rows:
+        print(f"## {name}: {n_frames} frames, no required rods")
+        return
     r = np.array(rows, float)
     cat, nd = r[:, 0], len(detectors)
     got = r[:, 1:1 + nd]

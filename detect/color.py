@@ -501,8 +501,9 @@ class ColorDetector:
         ok &= (npix >= 0.3 * length * np.minimum(width, w_exp))
         # a rod seen nearly end-on (shorter than the limits above): a solid blob of its colour with two free
         # ends, of its colour's width (its tips lie within a width of each other)
-        ok |= ((flags & 6) == 6) & (np.abs(ratio) < np.log(COMPACT_WIDTH)) & (score >= COMPACT_SCORE) & \
-            (npix >= COMPACT_AREA * w_exp ** 2) & (width >= 3.0)
+        ok |= ((length < self.min_length) | (length < 1.5 * width)) & ((flags & 6) == 6) & \
+            (np.abs(ratio) < np.log(COMPACT_WIDTH)) & (score >= max(COMPACT_SCORE, self.min_score)) & \
+            (npix >= COMPACT_AREA * w_exp ** 2) & (width >= MIN_WIDTH)
         if self.roi is not None and len(ok):
             ok &= _inside(self.roi, (q1 + q2) / 2)
         # the reported width: profiles that read a rod's shaded edges and stop at its neighbours
@@ -677,6 +678,9 @@ def _extend_hidden(q1: np.ndarray, q2: np.ndarray, refined: np.ndarray, labels: 
         e2 = np.where(total > 0, ext * (1 - w1), e2)
     f1, f2 = fars
     room = np.where(known, limit, np.inf) - ln
+    if lengths is not None:
+        # a far piece past the objects keeps the rod within the frame's longest rod with two free ends
+        room = np.minimum(room, lengths[-1] + PRIOR_TOL - ln)
     use1 = (f1 > 0) & (f1 <= room)
     e1 = np.where(use1, f1, e1)
     use2 = (f2 > 0) & (f2 <= room - e1)

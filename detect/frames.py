@@ -106,8 +106,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     if not p.is_file():
         raise FrameError(f"{p}: image not found")
     data = np.fromfile(p, dtype=np.uint8)
-    header = _header_of(data[:65536].tobytes())
-    if header and header.channels < 3:
+    header = _header_of(data[:_HEADER_MAX].tobytes())
+    if isinstance(header, ImageHeader) and header.channels < 3:
         raise _grey(p, header.channels)
     img = decode_image(data)
     if img is None:
@@ -173,13 +173,20 @@ class ImageHeader(NamedTuple):
 
     width: int
     height: int
-    #: colour channels coded in the file: 1 for greyscale (2 for greyscale with alpha), 3 or 4 for colour
+    #: colour channels coded in the file: 1 for greyscale (2 for greyscale with alpha), 3 or 4 for colour (a
+    #: PNG with a palette counts as 3)
     channels: int
 
 
-def _header_of(head: bytes) -> ImageHeader | None | bool:
+#: How far into a file its JPEG frame header is looked for (an Exif thumbnail may come before it).
+_HEADER_MAX = 256 * 1024
+#: `_header_of`: the JPEG's frame header may lie beyond the bytes given.
+_MORE = "more"
+
+
+def _header_of(head: bytes) -> ImageHeader | None | str:
     """The header of a JPEG or PNG whose first bytes are `head`; None when it is of neither format or the
-    header does not say; False when the JPEG's frame header may lie beyond `head`.
+    header does not say; `_MORE` when the JPEG's frame header may lie beyond `head`.
     """
     if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and len(head) >= 26:
         channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(head[25], 3)
@@ -192,7 +199,7 @@ def _header_of(head: bytes) -> ImageHeader | None | bool:
                                head[i + 9])
         if marker == 0xDA:
             return None
-    return False
+    return _MORE
 
 
 def image_header(path: str | os.PathLike) -> ImageHeader | None:
@@ -203,10 +210,10 @@ def image_header(path: str | os.PathLike) -> ImageHeader | None:
         head = fh.read(4096)
         while True:
             header = _header_of(head)
-            if header is not False:
+            if header != _MORE:
                 return header
             # the segments before the frame header run past what was read (an Exif thumbnail)
-            more = fh.read(min(len(head), 256 * 1024 - len(head)))
+            more = fh.read(min(len(head), _HEADER_MAX - len(head)))
             if not more:
                 return None
             head += more

@@ -195,7 +195,7 @@ def _varied_options(rng: np.random.Generator):
     return dataclasses.replace(base, **change)
 
 
-def training_scene(experiment: Experiment, seed: int):
+def training_scene(experiment: Experiment, seed: int) -> tuple[Experiment, Any, Any, Any]:
     """The scene of the training frame with renderer seed `seed` (`render_seed`): the experiment with its
     share of the rods (all in 40 % of the frames, else 25–100 %), the rod states, the camera (either of the
     default rig) and the render options; `render_frames` renders it with ``render_view(..., seed=seed,
@@ -203,7 +203,7 @@ def training_scene(experiment: Experiment, seed: int):
 
     Returns
     -------
-    (Experiment, Table, Camera, RenderOptions)
+    (Experiment, tracker.store.Table of the rod states, reconstruct.camera.Camera, simulate.render.RenderOptions)
     """
     from simulate.render import random_states
     from simulate.rig import default_rig

@@ -63,9 +63,11 @@ def test_rodtrack_detect_bad_input_exits_2_and_keeps_the_file(frame_dir, tmp_pat
     assert out.read_bytes() == before
 
 
-def test_rodtrack_detect_refuses_a_greyscale_frame_before_detecting(frame_dir, tmp_path, capsys):
-    """A greyscale frame among colour ones: one line naming it, exit 2, before any frame is detected; the
+def test_rodtrack_detect_refuses_a_greyscale_frame_before_detecting(frame_dir, tmp_path, capsys, monkeypatch):
+    """A greyscale frame among colour ones: one line naming it, exit 2, before any frame is decoded; the
     experiment file is left as it was."""
+    from detect import frames
+
     out = tmp_path / "exp.h5"
     assert main(["detect", str(frame_dir), "--cam", "cam1", "--out", str(out), "--quiet"]) == 0
     before = out.read_bytes()
@@ -76,7 +78,11 @@ def test_rodtrack_detect_refuses_a_greyscale_frame_before_detecting(frame_dir, t
     last = sorted(mixed.iterdir())[-1]
     cv2.imwrite(str(last), cv2.cvtColor(cv2.imread(str(last)), cv2.COLOR_BGR2GRAY))
     capsys.readouterr()
+    decoded = []
+    real = frames.decode_image
+    monkeypatch.setattr(frames, "decode_image", lambda data: decoded.append(1) or real(data))
     assert main(["detect", str(mixed), "--cam", "cam1", "--out", str(out), "--force", "--quiet"]) == 2
+    assert decoded == []  # refused from the headers, before any frame was decoded
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and last.name in err[0] and "greyscale" in err[0]
     assert out.read_bytes() == before

@@ -168,3 +168,16 @@ def test_greyscale_frames_are_refused(picture, tmp_path, name, image):
         got = read_image(path)
         assert got.shape == picture.shape and got.dtype == np.uint8
         assert np.array_equal(got, cv2.imread(str(path), cv2.IMREAD_COLOR))
+
+
+def test_a_greyscale_jpeg_whose_header_lies_past_64_kb_is_refused(picture, tmp_path):
+    """Application segments (128 kB) before the frame header: `image_header` and `read_image` read on to it."""
+    from detect.frames import image_header
+
+    data = _jpeg(picture[:, :, 1])
+    app2 = b"\xff\xe2" + struct.pack(">H", 65535) + bytes(65533)
+    path = tmp_path / "000001.jpg"
+    path.write_bytes(data[:2] + app2 + app2 + data[2:])
+    assert image_header(path).channels == 1
+    with pytest.raises(FrameError, match="a greyscale image"):
+        read_image(path)
