@@ -706,6 +706,22 @@ def test_far_piece_past_an_occluder(piece, far):
     assert out[0][0] == ref[0][0] == 20.0  # the occluder's run
 
 
+@pytest.mark.parametrize("limit, end", [(80.0, 64.2), (48.0, 55.2)])
+def test_a_far_piece_keeps_the_rod_within_its_length_limit(limit, end):
+    """Past the occluder (x = 51-60) a rod of the same colour crosses (x = 61-64): read as the rod's far
+    piece, it moves the end there (x = 64.2) only while the rod stays within its length limit; beyond it the
+    end goes half the occluder's run into it, as a hidden end without a far piece (`_extend_hidden`)."""
+    from detect.color import _extend_hidden
+
+    labels = np.zeros((40, 120), np.uint8)
+    labels[17:24, 10:51] = 1
+    labels[:, 51:61] = 9
+    labels[:, 61:65] = 1
+    q1, q2 = np.array([[10.0, 20.0]]), np.array([[50.2, 20.0]])
+    _, e2 = _extend_hidden(q1, q2, np.array([2]), labels, np.array([1]), np.array([7.0]), np.array([limit]), 0.5)
+    assert e2[0, 0] == pytest.approx(end, abs=0.01)
+
+
 def test_hidden_ends_kernel_matches_reference_on_rendered_frames(monkeypatch, mixture_frames):
     """The same on two rendered mixture frames (aspect ratios known: no chain, no continuation)."""
     from detect.color import ColorDetector
