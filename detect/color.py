@@ -448,17 +448,34 @@ class ColorDetector:
         stopped = np.column_stack([(flags & 2) == 0, (flags & 4) == 0])
         if self.aspect is not None and len(out):
             q1, q2, tip_shift = _tips(q1, q2, width, self.aspect[lab], flags)
+        # the reported widths (profiles that read a rod's shaded edges and stop at its neighbours; see below),
+        # here already where they give the hidden ends' length limit
+        profiles = self.refine and self.width_profiles and len(out) > 0
+        prof = None
+        if profiles and self.aspect is not None and self.hidden > 0:
+            prof = np.zeros(len(out))
+            _k.profile_widths(image, labels, np.ascontiguousarray(out[:, :5]), lab.astype(np.uint8), prof)
         if self.hidden > 0 and len(out):
             limit = np.full(len(out), np.inf)
             if self.aspect is not None:
                 a = self.aspect[lab]
-                span = a * np.maximum(width, 1.0)
-                # the widths read a little wide (blur, shading): the rods with two free ends calibrate the
-                # longest projected length per apparent width of this frame (the median of sin θ is √3/2)
-                free = ((out[:, 7].astype(np.int64) & 6) == 6) & (a > 0)
-                ratio = np.linalg.norm(q2 - q1, axis=1)[free] / span[free]
-                k = float(np.clip(_median(ratio) / MEDIAN_SIN, 0.7, 1.2)) if len(ratio) >= 8 else 1.0
-                limit = np.where(a > 0, k * a * np.maximum(width, w_exp), np.inf)
+                if prof is not None:
+                    # the profile widths are the rods' apparent diameters (within 2 % on rendered frames): the
+                    # longest projected length is the aspect ratio times that
+                    # a rod partly covered along its length reads narrow: at least its colour's median here
+                    med = np.zeros(len(self._tracked))
+                    for c in np.unique(lab):
+                        med[c] = _median(prof[lab == c])
+                    limit = np.where(a > 0, a * np.maximum(prof, med[lab]), np.inf)
+                else:
+                    # the band widths read a little wide (blur, shading): the rods with two free ends calibrate
+                    # the longest projected length per apparent width of this frame (the median of sin θ is
+                    # √3/2)
+                    span = a * np.maximum(width, 1.0)
+                    free = ((out[:, 7].astype(np.int64) & 6) == 6) & (a > 0)
+                    ratio = np.linalg.norm(q2 - q1, axis=1)[free] / span[free]
+                    k = float(np.clip(_median(ratio) / MEDIAN_SIN, 0.7, 1.2)) if len(ratio) >= 8 else 1.0
+                    limit = np.where(a > 0, k * a * np.maximum(width, w_exp), np.inf)
             if max_len is not None:
                 limit = np.minimum(limit, 1.12 * max_len)
             lengths = None
@@ -510,7 +527,9 @@ class ColorDetector:
         # (`_color_kernels.profile_widths`; the width above, which the ends, limits and score use, reads
         # the pixel fit's band and misses them)
         reported = width[ok]
-        if self.refine and self.width_profiles and ok.any():
+        if prof is not None:
+            reported = prof[ok]
+        elif profiles and ok.any():
             reported = np.zeros(int(ok.sum()))
             _k.profile_widths(image, labels, np.ascontiguousarray(out[ok, :5]), lab[ok].astype(np.uint8), reported)
         res = Table({

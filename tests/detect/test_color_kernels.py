@@ -845,11 +845,13 @@ def test_own_runs_kernel_is_its_reference_on_rendered_frames(monkeypatch, mixtur
     for im, _ in mixture_frames:
         det(im)
     assert len(calls) == len(mixture_frames)
-    moved = 0
+    moved = unbound = 0
     for q1, q2, u, ln, refined, labels, lab, width, top, own_min, out in calls:
-        for cap in (top, np.minimum(top, ln + 6.0)):
+        for cap in (top, np.minimum(top, ln + 6.0), np.where(top > 0, 1e9, 0.0)):
             got = np.zeros_like(out)
             kernel(q1, q2, u, ln, refined, labels, lab, width, cap, own_min, got)
             np.testing.assert_array_equal(got, R.own_runs(q1, q2, u, ln, refined, labels, lab, width, cap, own_min))
         moved += int(np.count_nonzero(out))
-    assert moved >= 2  # ends moved on these two frames (the drawn cases: test_color_detect.py)
+        unbound += int(np.count_nonzero(got))
+    # ends moved on these two frames (the drawn cases: test_color_detect.py), more without the length bound
+    assert moved >= 1 and unbound >= 2
