@@ -36,8 +36,9 @@ def test_mixture_frames_recall_precision_and_endpoint_error(mixture_result, exp)
     truth, det = mixture_result
     m = detection_metrics(truth, det, tracked=exp.palette.tracked)
     assert m.n_truth >= 170  # two frames of 96 tracked rods, most of them visible
-    # measured: recall 0.865, precision 0.856, median 1.24 px, p95 4.3 px (0.848 / 0.830 / 1.30 / 4.3 before
-    # far pieces past an occluder were read across blends and the length limit took the class's width;
+    # measured: recall 0.876, precision 0.867, median 1.36 px, p95 4.3 px (0.865 / 0.856 / 1.24 / 4.3 before the
+    # hidden ends' length limit came from the profile widths; 0.848 / 0.830 / 1.30 / 4.3 before far pieces past
+    # an occluder were read across blends and the length limit took the class's width;
     # 0.843 / 0.824 / 1.34 / 4.3 before ends inside their own class went on to where it stops)
     assert m.recall >= 0.75
     assert m.precision >= 0.72

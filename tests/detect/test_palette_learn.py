@@ -46,7 +46,9 @@ def test_learned_palette_detects_as_well_as_the_hand_palette(learned, six_frames
         det = ColorDetector(pal, aspect=aspect_ratios(exp))
         res[name] = detection_metrics(truth, stack([det(im) for im, _ in six_frames]),
                                       tracked=exp.palette.tracked)
-    # measured: hand 0.851 / 0.822 / 1.03 px, learned 0.836 / 0.820 / 0.89 px (recall / precision / median;
+    # measured: hand 0.870 / 0.840 / 0.99 px, learned 0.842 / 0.825 / 0.88 px (recall / precision / median;
+    # 0.851 / 0.822 / 1.03 and 0.836 / 0.820 / 0.89 px before the far pieces, end-on rods and the length
+    # limit from the profile widths of 2026-12-18, which the hand palette gains more from;
     # 0.840 / 0.823 / 0.90 px before the ends stopped at an object had their own offset, end_stopped);
     # learned without `aspect` its end offset, -0.81 px, was the tips' correction, applied a second time:
     # 0.827 / 0.817 / 1.22 px (docs/detection.md)
