@@ -63,9 +63,18 @@ DIRECTIONS = 400  # directions a rod's longest projected length is searched over
 
 
 def owner_map(geo: dict, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The rod each pixel centre shows (-1: the wall), that rod's surface depth there (m), and each rod's
-    pixel centres in the image inside its silhouette, from the renderer's geometry (`_rod_geometry` without
-    motion samples: one capsule per rod)."""
+    """The rod each pixel centre shows, from the renderer's geometry (`simulate.render._rod_geometry` without
+    motion samples: one capsule per rod, "seg" (N, 4) px, "rad" (N, 2) px, "depth" (N, 2) m, "bulge" (N,) m).
+
+    Returns
+    -------
+    owner : (height, width) int64 ndarray
+        The nearest rod whose silhouette covers the pixel centre, -1 for the wall.
+    zbuf : (height, width) float64 ndarray
+        That rod's surface depth there, m (inf on the wall).
+    n_inside : (N,) int64 ndarray
+        Each rod's pixel centres in the image inside its silhouette.
+    """
     seg, rad, dep, bulge = geo["seg"], geo["rad"], geo["depth"], geo["bulge"]
     zbuf = np.full((height, width), np.inf)
     owner = np.full((height, width), -1, np.int64)
@@ -106,8 +115,10 @@ def longest_projection(cam, center: np.ndarray, length: np.ndarray) -> np.ndarra
     return np.nanmax(np.linalg.norm(px[1] - px[0], axis=2), axis=1)
 
 
-def _reach(owner, zbuf, i, start, direction, zref, depth_known, seam) -> float:
-    """How far past `start` (px, along `direction`) rod i's tip may lie: past its own pixels (its cap) and a
+def _reach(owner: np.ndarray, zbuf: np.ndarray, i: int, start: np.ndarray, direction: np.ndarray, zref: float,
+           depth_known: bool, seam: float) -> float:
+    """How far (px) past `start` ((2,) px, along the unit `direction`) rod i's tip may lie, on the `owner_map`
+    (`zref`: the rod's depth at that end, m): past its own pixels (its cap) and a
     seam of at most `seam` px of wall (which the blur of the frames closes), the stretch of other rods (with
     the depth order: only those nearer than `zref`) up to where rod i would show; 0 when no other rod
     follows (a free end). Leaving the image counts as hidden."""
@@ -135,8 +146,8 @@ def oracle_found(lo: float, reach1: float, reach2: float, lmax: float, hidden: t
                  rng: np.random.Generator) -> bool:
     """Whether the oracle's best guess of the two ends' extensions lies within the gate of the truth.
 
-    lo: the visible length (px); reach1, reach2: how far past each visible end the tip may lie; lmax: the
-    projected length at sin θ = 1; hidden: the true extensions."""
+    lo: the visible length (px); reach1, reach2: how far (px) past each visible end the tip may lie; lmax:
+    the projected length at sin θ = 1 (px); hidden: the true extensions (px); rng: the Monte Carlo draws."""
     if reach1 + reach2 <= 0:
         return hidden[0] + hidden[1] <= 2 * GATE
     lm = max(lmax, lo + STEP)
