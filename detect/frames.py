@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 __all__ = ["FrameError", "FrameSource", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "ImageHeader", "check_image",
-           "decode_image", "image_header", "image_size", "numbered_images", "prefetch", "read_image"]
+           "decode_image", "image_header", "numbered_images", "prefetch", "read_image"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
@@ -106,7 +106,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     if not p.is_file():
         raise FrameError(f"{p}: image not found")
     data = np.fromfile(p, dtype=np.uint8)
-    header = _header_of(data[:_HEADER_MAX].tobytes())
+    header = _header_of(data[:_HEADER_MAX])
     if isinstance(header, ImageHeader) and header.channels < 3:
         raise _grey(p, header.channels)
     img = decode_image(data)
@@ -184,19 +184,21 @@ _HEADER_MAX = 256 * 1024
 _MORE = "more"
 
 
-def _header_of(head: bytes) -> ImageHeader | None | str:
-    """The header of a JPEG or PNG whose first bytes are `head`; None when it is of neither format or the
-    header does not say; `_MORE` when the JPEG's frame header may lie beyond `head`.
+def _header_of(head: bytes | np.ndarray) -> ImageHeader | None | str:
+    """The header of a JPEG or PNG whose first bytes are `head` (bytes, or a uint8 array: read in place); None
+    when it is of neither format or the header does not say; `_MORE` when the JPEG's frame header may lie
+    beyond `head`.
     """
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and len(head) >= 26:
-        channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(head[25], 3)
-        return ImageHeader(int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), channels)
-    if head[:2] != b"\xff\xd8":
+    if bytes(head[:8]) == b"\x89PNG\r\n\x1a\n" and bytes(head[12:16]) == b"IHDR" and len(head) >= 26:
+        channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(int(head[25]), 3)
+        return ImageHeader(int.from_bytes(bytes(head[16:20]), "big"), int.from_bytes(bytes(head[20:24]), "big"),
+                           channels)
+    if bytes(head[:2]) != b"\xff\xd8":
         return None
     for marker, i in _jpeg_segments(head):
         if marker in _SOF and i + 10 <= len(head):
-            return ImageHeader(int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big"),
-                               head[i + 9])
+            return ImageHeader(int.from_bytes(bytes(head[i + 7:i + 9]), "big"),
+                               int.from_bytes(bytes(head[i + 5:i + 7]), "big"), int(head[i + 9]))
         if marker == 0xDA:
             return None
     return _MORE
@@ -217,12 +219,6 @@ def image_header(path: str | os.PathLike) -> ImageHeader | None:
             if not more:
                 return None
             head += more
-
-
-def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
-    """(width, height) of a JPEG or PNG file from its header (`image_header`), or None."""
-    header = image_header(path)
-    return None if header is None else (header.width, header.height)
 
 
 def _grey(path: Path, channels: int) -> FrameError:

@@ -118,9 +118,13 @@ def test_read_image_names_the_bad_file(picture, tmp_path):
 
 
 def test_image_size_and_a_folder_of_mixed_sizes(picture, tmp_path):
-    """`image_size` reads a JPEG's or PNG's size from its header; `FrameSource.check_frames` refuses a folder
+    """`image_header` reads a JPEG's or PNG's size from its header; `FrameSource.check_frames` refuses a folder
     whose frames differ in size, naming the first odd one (`rodtrack detect` and `process` check it)."""
-    from detect.frames import FrameSource, image_size
+    from detect.frames import FrameSource, image_header
+
+    def image_size(path):
+        header = image_header(path)
+        return None if header is None else (header.width, header.height)
 
     h, w = picture.shape[:2]
     cv2.imwrite(str(tmp_path / "000001.jpg"), picture)
