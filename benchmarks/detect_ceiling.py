@@ -196,13 +196,15 @@ def keypoint_scenes(n_frames: int):
 
 
 def _found(truth, dt) -> set[int]:
+    """The truth rows of one frame a detection matches, as `tracker.evaluate.detection_metrics` matches them
+    (every truth rod of a colour takes part; the rods less than half visible then do not count)."""
     found = set()
     for c in np.unique(truth["color"]):
-        a = np.flatnonzero((truth["color"] == c) & (truth["visible"] >= 0.5))
+        a = np.flatnonzero(truth["color"] == c)
         b = np.flatnonzero(dt["color"] == c)
         ia, _, _ = match_rods(np.c_[truth["x1"][a], truth["y1"][a]], np.c_[truth["x2"][a], truth["y2"][a]],
                               np.c_[dt["x1"][b], dt["y1"][b]], np.c_[dt["x2"][b], dt["y2"][b]], gate=GATE)
-        found |= set(a[ia].tolist())
+        found |= set(a[ia][truth["visible"][a[ia]] >= 0.5].tolist())
     return found
 
 

@@ -461,8 +461,8 @@ class ColorDetector:
                 a = self.aspect[lab]
                 if prof is not None:
                     # the profile widths are the rods' apparent diameters (within 2 % on rendered frames): the
-                    # longest projected length is the aspect ratio times that
-                    # a rod partly covered along its length reads narrow: at least its colour's median here
+                    # longest projected length is the aspect ratio times that, and at least times its colour's
+                    # median here (a rod partly covered along its length reads narrow)
                     med = np.zeros(len(self._tracked))
                     for c in np.unique(lab):
                         med[c] = _median(prof[lab == c])
