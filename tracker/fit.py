@@ -10,7 +10,9 @@ Per track (rows of ``/rods`` with one particle id ≥ 0):
    inside the gap;
 2. *jumps* in the measured centres (a frame-to-frame step far longer than the rod's steps around it and than
    the noise: the track went on with another rod, or the reconstruction jumped) split the track there; a jump
-   that comes back within a few frames is a spike, whose frames are left out (`FitParams.jump_ratio`);
+   that comes back within a few frames is a spike, whose frames are left out (`FitParams.jump_ratio`); the
+   same test on the axes leaves out the frames whose axis turns away and back (an end found wrong at the
+   right centre and length);
 3. centre: `tracker.trendfilter.fit_trend` of order 2 → continuous piecewise-linear centre, velocity
    (slope · fps), kinks with sub-frame times and velocity changes; *excursions* (kinks a few frames apart
    whose velocity changes cancel, far faster than the rod before and after) are measurement errors the fit
@@ -157,6 +159,11 @@ class FitParams:
         or two) leaves those frames out of the fit instead (a side of a spike across missing frames is measured
         against the rod's step of one frame: the error does not grow with the frames missing beside it, while
         the return allows for the rod's steps over them).
+        The same test on the measured axes u (the steps |Δu| are the turn in rad for small turns; spikes only:
+        a rod's rotation may change at once at a hit) leaves out the frames whose axis turns away and back at
+        the right centre and length (an end found wrong in one camera): unchecked, the ω fit follows them
+        with plateaus at several times the rod's rate (on the full simulated drop the thick rods' Haff time of
+        the rotational energy +44 % → +3 %).
         Unchecked, the fit bridges a jump by a ramp and kinks at many times the rod's speed. Tracks with fewer
         than 14 measured frames are not tested. 0: off.
     excursion_ratio : float
@@ -424,6 +431,7 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     starts = np.zeros(0, np.int64)
     if prm.jump_ratio > 0:
         spike, starts = _jumps(frames, (p1 + p2) / 2, good, prm.jump_ratio)
+        spike |= _jumps(frames, _continuous_axes(p1, p2, good & ~spike), good & ~spike, prm.jump_ratio)[0]
         if spike.any():
             good = good & ~spike
             p1, p2 = p1.copy(), p2.copy()
@@ -445,6 +453,21 @@ def _measured(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         return np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1) & (
             np.linalg.norm(p2 - p1, axis=1) > 0)
+
+
+def _continuous_axes(p1: np.ndarray, p2: np.ndarray, good: np.ndarray) -> np.ndarray:
+    """Unit axes (p2 − p1)/|p2 − p1| on the `good` rows (NaN elsewhere), the sign kept continuous along them
+    (u · u_prev > 0).
+    """
+    u = np.full(p1.shape, np.nan)
+    d = p2[good] - p1[good]
+    u[good] = d / np.linalg.norm(d, axis=1)[:, None]
+    prev = None
+    for t in np.flatnonzero(good):
+        if prev is not None and np.dot(u[t], prev) < 0:
+            u[t] = -u[t]
+        prev = u[t]
+    return u
 
 
 def _mad(x: np.ndarray) -> np.ndarray | float:
@@ -647,16 +670,9 @@ def _fit_piece(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, fps: float, p
     c = np.full((n, 3), np.nan)
     u = np.full((n, 3), np.nan)
     good = _measured(p1, p2)
-    d = p2[good] - p1[good]
     c[idx[good]] = (p1[good] + p2[good]) / 2
-    u[idx[good]] = d / np.linalg.norm(d, axis=1)[:, None]
+    u[idx[good]] = _continuous_axes(p1, p2, good)[good]
     obs = np.all(np.isfinite(c), axis=1)
-    # axis sign continuity along the track (u · u_prev > 0)
-    prev = None
-    for t in np.flatnonzero(obs):
-        if prev is not None and np.dot(u[t], prev) < 0:
-            u[t] = -u[t]
-        prev = u[t]
 
     empty3 = np.zeros((0, 3))
     if obs.sum() < prm.min_frames:

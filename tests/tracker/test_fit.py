@@ -221,6 +221,31 @@ def test_a_spike_is_left_out_of_the_fit():
         assert np.max(np.linalg.norm(f.velocity - vel, axis=1)) < 0.003
 
 
+def test_an_axis_spike_is_left_out_of_the_fit():
+    """Frames 100–101 of a rod turning at 8 rad/s have their axis 70° off, at the right centre and length (the
+    full simulated drop's rods with an end found wrong): unchecked, the ω fit follows the turn out and back,
+    off by twice the rod's rate for six frames (on the full drop plateaus of 12 frames at 6 times the rod's rate
+    doubled the thick rods' rotational energy over a quarter second). The jump test on the axes leaves the two
+    frames out and ω is right everywhere.
+    A fast rod (60 rad/s, 0.6 rad a frame) loses no frame to it."""
+    frames, p1, p2, _, w_true = rotating_rod(n=200, w=8.0, seed=4)
+    c, half = (p1 + p2) / 2, (p2 - p1) / 2
+    a = np.radians(70.0)
+    tilted = math.cos(a) * half + math.sin(a) * np.linalg.norm(half, axis=1)[:, None] * [0.0, 0.0, 1.0]
+    q1, q2 = p1.copy(), p2.copy()
+    q1[100:102] = c[100:102] - tilted[100:102]
+    q2[100:102] = c[100:102] + tilted[100:102]
+    raw = fit_track(frames, q1, q2, fps=FPS, params=FitParams(**RAW))
+    assert np.max(np.linalg.norm(raw.omega - w_true, axis=1)) > 15.0
+    f = fit_track(frames, q1, q2, fps=FPS)
+    assert np.flatnonzero(~f.observed).tolist() == [100, 101]
+    assert np.max(np.linalg.norm(f.omega[3:-3] - w_true, axis=1)) < 2.0
+    frames, p1, p2, _, w_true = rotating_rod(n=200, w=60.0, seed=4)
+    fast = fit_track(frames, p1, p2, fps=FPS)
+    assert fast.observed.all()
+    assert np.median(np.linalg.norm(fast.omega - w_true, axis=1)) < 3.0
+
+
 def test_a_spike_next_to_missing_frames_is_left_out():
     """A spike beside missing frames: its step across them is no longer than the rod's steps over the frames
     it spans, but the error does not grow with them, so it is a side of the spike (against the rod's step of
