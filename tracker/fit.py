@@ -124,7 +124,8 @@ class FitParams:
     min_significance : float
         Smallest centre kink kept, in standard errors of its velocity change.
     min_frames : int
-        Tracks with fewer observed frames get a straight-line fit and no events.
+        Tracks with fewer observed frames get a straight-line fit over their longest run of consecutive
+        observed frames (no ``/fit`` rows elsewhere) and no events.
     event_axis_noise : float
         Events take the observed axis at their time when the track's axis noise (`axis_noise`) is at most
         this, rad, else the smoothed axis: 0 always smoothed, the default 1 rad practically always observed
@@ -436,6 +437,13 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
             good = good & ~spike
             p1, p2 = p1.copy(), p2.copy()
             p1[spike] = p2[spike] = np.nan
+    rows = np.flatnonzero(good)
+    if len(rows) < prm.min_frames:
+        # too few rods for a fit: a line, over consecutive frames only (the few rows of fragments linked across
+        # a gap, mostly ghosts of wrong stereo pairs, made fast straight paths: on the full simulated drops
+        # 0.3 % of /fit's rows after 3 s with half its kinetic energy; the analysis leaves most of them out as
+        # tracks seen for 0.1 s or less)
+        starts = np.union1d(starts, rows[1:][np.diff(frames[rows]) > 1])
     pieces = _pieces(frames, good, prm.max_gap, starts)
     if len(pieces) > 1:
         # a piece with too few frames for a fit (between two long gaps, or at a track's end) gives no

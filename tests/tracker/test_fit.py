@@ -165,6 +165,21 @@ def test_short_tracks_get_a_line_and_no_events():
     assert len(f.kink_frames) == 0 and np.all(f.omega == 0)
 
 
+def test_a_short_track_is_not_bridged_across_a_gap():
+    """A fragment of two rows linked across 7 missing frames to three rows 70 mm away (ghosts of wrong stereo
+    pairs in the full simulated drop): fewer rods than `min_frames`, so the line is fitted over the longest run
+    of consecutive frames only; the other rows get no velocity. Fitted whole (`min_frames` 5), the track runs
+    across the gap at about 1 m/s."""
+    frames, p1, p2, vel, _ = rotating_rod(n=10, noise=0.0)
+    keep = np.isin(frames, [0, 1, 7, 8, 9])
+    off = np.where((frames >= 7)[:, None], np.array([-0.07, 0.0, 0.0]), 0.0)
+    f = fit_track(frames[keep], (p1 + off)[keep], (p2 + off)[keep], fps=FPS)
+    assert f.frames[np.isfinite(f.velocity[:, 0])].tolist() == [7, 8, 9]
+    np.testing.assert_allclose(f.velocity, vel[7:], atol=1e-12)
+    whole = fit_track(frames[keep], (p1 + off)[keep], (p2 + off)[keep], fps=FPS, params=FitParams(min_frames=5))
+    assert np.all(np.isfinite(whole.velocity)) and np.max(np.linalg.norm(whole.velocity, axis=1)) > 0.5
+
+
 def test_a_gap_longer_than_max_gap_splits_the_fit():
     """A wrong link across a 25-frame gap (after it the track follows a rod 7 mm away): bridged, the fit
     invents two kinks and a fast segment through the gap; split (max_gap 10), each piece keeps its own
