@@ -432,7 +432,7 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
     starts = np.zeros(0, np.int64)
     if prm.jump_ratio > 0:
         spike, starts = _jumps(frames, (p1 + p2) / 2, good, prm.jump_ratio)
-        spike |= _jumps(frames, _continuous_axes(p1, p2, good & ~spike), good & ~spike, prm.jump_ratio)[0]
+        spike |= _jumps(frames, _axis_products(p1, p2, good & ~spike), good & ~spike, prm.jump_ratio)[0]
         if spike.any():
             good = good & ~spike
             p1, p2 = p1.copy(), p2.copy()
@@ -478,6 +478,17 @@ def _continuous_axes(p1: np.ndarray, p2: np.ndarray, good: np.ndarray) -> np.nda
     return u
 
 
+def _axis_products(p1: np.ndarray, p2: np.ndarray, good: np.ndarray) -> np.ndarray:
+    """The axes as their outer products u uᵀ, flattened: (n, 9), NaN off the `good` rows. They do not depend
+    on the sign of u, and ‖u uᵀ − v vᵀ‖ = √2 sin θ for axes θ apart, so that an axis off by nearly 90° for a
+    few frames comes back to where it was (the sign-continuous axes would come back reversed).
+    """
+    u = np.full(p1.shape, np.nan)
+    d = p2[good] - p1[good]
+    u[good] = d / np.linalg.norm(d, axis=1)[:, None]
+    return (u[:, :, None] * u[:, None, :]).reshape(len(u), 9)
+
+
 def _mad(x: np.ndarray) -> np.ndarray | float:
     """Robust standard deviation along the first axis: 1.4826 × the median absolute deviation (σ for
     Gaussian values).
@@ -501,7 +512,8 @@ def _length_outliers(p1: np.ndarray, p2: np.ndarray, good: np.ndarray, tol: floa
 
 def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
     """Jumps in a track's measured centres (`FitParams.jump_ratio`): the rows of spikes (to leave out) and
-    the rows after the other jumps (where a piece must start).
+    the rows after the other jumps (where a piece must start). `c` : (n, k), the centres or the axes'
+    products (`_axis_products`).
     """
     rows = np.flatnonzero(good)
     spike = np.zeros(len(frames), bool)
@@ -515,7 +527,7 @@ def _jumps(frames: np.ndarray, c: np.ndarray, good: np.ndarray, ratio: float) ->
     speed = np.r_[np.full(w, np.nan), step / dt, np.full(w, np.nan)]
     around = np.lib.stride_tricks.sliding_window_view(speed, 2 * w + 1)
     ref = np.nanmedian(np.delete(around, w, axis=1), axis=1)
-    grid = np.zeros((int(f[-1] - f[0]) + 1, 3))
+    grid = np.zeros((int(f[-1] - f[0]) + 1, x.shape[1]))
     grid[f - f[0]] = x
     on = np.zeros(len(grid), bool)
     on[f - f[0]] = True

@@ -237,7 +237,7 @@ def test_a_spike_is_left_out_of_the_fit():
 
 
 def test_an_axis_spike_is_left_out_of_the_fit():
-    """Frames 100–101 of a rod turning at 8 rad/s have their axis 70° off, at the right centre and length (the
+    """Frames 100–101 of a rod turning at 8 rad/s have their axis 70° off (frames 120–122: nearly square to it), at the right centre and length (the
     full simulated drop's rods with an end found wrong): unchecked, the ω fit follows the turn out and back,
     off by twice the rod's rate for six frames (on the full drop plateaus of 12 frames at 6 times the rod's rate
     doubled the thick rods' rotational energy over a quarter second). The jump test on the axes leaves the two
@@ -254,6 +254,17 @@ def test_an_axis_spike_is_left_out_of_the_fit():
     assert np.max(np.linalg.norm(raw.omega - w_true, axis=1)) > 15.0
     f = fit_track(frames, q1, q2, fps=FPS)
     assert np.flatnonzero(~f.observed).tolist() == [100, 101]
+    assert np.max(np.linalg.norm(f.omega[3:-3] - w_true, axis=1)) < 2.0
+    # nearly square to the rod for three frames, leaning against its turn: the rod turns on past 90° from it,
+    # so the sign-continuous axes would come back reversed
+    th = 8.0 * 121 / FPS - math.pi / 2
+    e = math.sin(math.radians(30.0))
+    square = 0.005 * np.array([e * math.cos(th), e * math.sin(th), math.sqrt(1 - e * e)])
+    q1, q2 = p1.copy(), p2.copy()
+    q1[120:123] = c[120:123] - square
+    q2[120:123] = c[120:123] + square
+    f = fit_track(frames, q1, q2, fps=FPS)
+    assert np.flatnonzero(~f.observed).tolist() == [120, 121, 122]
     assert np.max(np.linalg.norm(f.omega[3:-3] - w_true, axis=1)) < 2.0
     frames, p1, p2, _, w_true = rotating_rod(n=200, w=60.0, seed=4)
     fast = fit_track(frames, p1, p2, fps=FPS)
