@@ -38,6 +38,7 @@ import os
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
+from statistics import NormalDist
 
 import numpy as np
 
@@ -93,6 +94,14 @@ _CORR_WINDOW = 12
 _CORR_MIN_ROWS = 40
 _CORR_MIN_TRACKS = 5
 _CORR_MIN_SCALE = 1.3
+# the tail calibration of a drop's centre noise (`calibrated_params`, when the length factor is applied): the
+# kink statistic of the residuals read at this quantile of its spread (95 %: the kink tests act in the tails),
+# on the _TAIL_TRACKS tracks with the most measured frames, refitted until the factors move by less than
+# _TAIL_TOL (at most _TAIL_ROUNDS refits)
+_TAIL_QUANTILE = 0.95
+_TAIL_TRACKS = 48
+_TAIL_TOL = 0.03
+_TAIL_ROUNDS = 8
 # rows with a wrong rod length (`FitParams.length_tolerance`): off by more than this many robust standard
 # deviations of the track's lengths too; tracks with fewer measured rows are not tested
 _LENGTH_SPREADS = 5.0
@@ -199,8 +208,11 @@ class FitParams:
         errors come from the same ends and persist at least as long (measured against the truth on the full
         simulated drop; docs/trajectories.md), not from a test of its own. The full simulated drops'
         reconstructed rods give about 3; with it the particle collision F1 goes 0.31 → 0.46 and the Haff
-        times come nearer the truth. False: the noise is taken as white. `fit_track` and `fit_batch` fit with
-        the parameters they are given (the factor is a property of the whole drop).
+        times come nearer the truth. Where the factor applies, the centre's factor per axis is then calibrated
+        in the tails of the fit's residuals (`calibrated_params`: errors common to both ends never show in the
+        lengths; on those drops y and z settle near 6, x near 3.3; particle F1 0.46 → 0.53). False: the noise
+        is taken as white. `fit_track` and `fit_batch` fit with the parameters they are given (the factor is a
+        property of the whole drop).
     """
 
     kink_cost: float = 6.0
@@ -902,6 +914,95 @@ def residual_noise_scale(results: Iterable[tuple[int, int, TrackFit]], scale=1.0
     return _mad(r) * np.sqrt((1 + rho) / (1 - rho))
 
 
+def residual_tail_scale(results: Iterable[tuple[int, int, TrackFit]], scale=1.0, *,
+                        window: int = _CORR_WINDOW, quantile: float = _TAIL_QUANTILE) -> np.ndarray:
+    """How many times the white-noise level the kink tests see in the centre residuals of fitted tracks, per
+    axis, read in the tails: per track with at least 40 measured frames, the kink statistic of its residuals
+    y − x (`_kink_statistic`, half-window `window`) at the `quantile` of its absolute deviation from the
+    median, over that quantile of a standard normal's, in units of the track's white-noise level (its
+    `TrackFit.noise` over the `scale` it was fitted with); the median over the tracks.
+
+    White noise gives about 0.9 (the fit takes up a little of it). A fit whose kinks follow errors that persist
+    takes up their tails too, so the scale reads low until those kinks are gone: `calibrated_params` refits
+    with it until it settles.
+
+    Returns
+    -------
+    (3,) float ndarray
+        NaN on an axis with fewer than 5 such tracks.
+    """
+    scale = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,))
+    q = NormalDist().inv_cdf(0.5 + quantile / 2)
+    per_axis: list[list[float]] = [[], [], []]
+    for _, _, f in results:
+        sig = f.noise / scale
+        if f.center_raw is None or not np.all(np.isfinite(sig) & (sig > 0)):
+            continue
+        r = f.center_raw - f.center
+        on = np.all(np.isfinite(r), axis=1)
+        if on.sum() < _CORR_MIN_ROWS or len(r) < 2 * window + 1:
+            continue
+        for a in range(3):
+            z = _kink_statistic(np.where(on, r[:, a], 0.0), on, window)
+            if len(z) >= 10:
+                per_axis[a].append(float(np.quantile(np.abs(z - np.median(z)), quantile)) / q / sig[a])
+    return np.array([float(np.median(v)) if len(v) >= _CORR_MIN_TRACKS else math.nan for v in per_axis])
+
+
+def calibrated_params(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]], params: FitParams,
+                      fps: float, fit_all) -> tuple[FitParams, dict]:
+    """`params_for`, then, where it applied the length factor, the centre noise calibrated in the tails.
+
+    The rod lengths see only the difference of the two ends' errors; an error common to both (a stereo pair off
+    in depth for a few frames) moves the centre and not the length, and the centre's errors are far more
+    heavy-tailed than the lengths' (on the full simulated drops the truth's centre errors give a kink
+    statistic whose 95th percentile is 3.9 / 7.4 / 7.0 times the white-noise level in x / y / z, the
+    lengths' 3.6). So the tracks with the most measured frames (`_TAIL_TRACKS`) are fitted and refitted, each
+    axis's noise factor set to the larger of the length factor and `residual_tail_scale` of the previous fit,
+    until no factor moves by more than `_TAIL_TOL` (at most `_TAIL_ROUNDS` refits). On seed 0 the factors settle
+    at 3.5 / 6.0 / 6.1 after 7 refits (the fits of those tracks that are left have lighter tails than the
+    truth's errors over every row), and the Haff times' errors fall from +23 / +20 % to +14 / +15 % with
+    particle collision F1 0.46 → 0.53 (docs/trajectories.md).
+
+    Parameters
+    ----------
+    tracks : list of (particle, rodtype, frames, p1, p2)
+    params : FitParams
+    fps : float
+    fit_all : callable
+        fit_all(tracks, params) → list of (particle, rodtype, TrackFit): how the stage fits tracks (a process
+        pool, a cluster).
+
+    Returns
+    -------
+    FitParams, dict
+        As `params_for`, the ``noise_scale_used`` calibrated, with ``tail_noise_scale`` (the residuals' tail
+        scale of the last fit, per axis; NaN when not calibrated) and ``tail_rounds`` (fits of the calibration).
+    """
+    prm, info = params_for(tracks, params)
+    info.update(tail_noise_scale=[math.nan] * 3, tail_rounds=0)
+    if not info["noise_factor_applied"]:
+        return prm, info
+    factor = info["length_noise_scale"]
+    base = np.broadcast_to(np.asarray(params.noise_scale, dtype=np.float64), (3,))
+    used = base * factor
+    counts = [int(_measured(a, b).sum()) for _, _, _, a, b in tracks]
+    sub = [tracks[i] for i in sorted(np.argsort(counts, kind="stable")[::-1][:_TAIL_TRACKS])]
+    tail = np.full(3, np.nan)
+    rounds = 0
+    for rounds in range(1, _TAIL_ROUNDS + 1):
+        tail = residual_tail_scale(fit_all(sub, replace(prm, noise_scale=tuple(float(x) for x in used))), used)
+        new = base * np.fmax(factor, tail)
+        moved = float(np.max(np.abs(new / used - 1.0)))
+        used = new
+        if moved < _TAIL_TOL:
+            break
+    prm = replace(prm, noise_scale=tuple(float(x) for x in used))
+    info.update(noise_scale_used=[float(x) for x in used], tail_noise_scale=[float(x) for x in tail],
+                tail_rounds=rounds)
+    return prm, info
+
+
 def _kink_statistic(g: np.ndarray, on: np.ndarray, w: int) -> np.ndarray:
     """The kink statistic of a series on a frame grid (`g` on the frames `on`), in units of its white-noise
     standard deviation per unit noise: at each frame t the least-squares slope over the observed frames of
@@ -1084,25 +1185,32 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     if not (isinstance(workers, int) and workers >= 1):
         raise FitError(f"fit: workers must be an integer >= 1, got {workers!r}")
     tracks = tracks_of(rods)
-    prm, info = params_for(tracks, prm)
     fps = float(experiment.fps)
-    results: list[tuple[int, int, TrackFit]] = []
-    if tracks:
-        nb = max(1, min(len(tracks), 4 * workers))
-        batches = [tracks[i::nb] for i in range(nb)]
-        if workers == 1:
-            for b in progress(batches, desc="fit", unit="batch", quiet=quiet):
-                results += fit_batch(b, fps, prm)
-        else:
-            _warm_up(prm)
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futs = [pool.submit(fit_batch, b, fps, prm) for b in batches]
-                for f in progress(futs, desc="fit", unit="batch", quiet=quiet):
-                    results += f.result()
-        results.sort(key=lambda r: r[0])
+    prm, info = calibrated_params(tracks, prm, fps, lambda t, p: _fit_tracks(t, fps, p, workers, True))
+    results = _fit_tracks(tracks, fps, prm, workers, quiet)
     fit, coll = assemble(results, experiment, params=prm, collision_params=collision_params)
     fit.attrs.update(info)
     return fit, coll
+
+
+def _fit_tracks(tracks: list, fps: float, prm: FitParams, workers: int, quiet: bool) -> list:
+    """`fit_batch` over the tracks in batches, in `workers` processes; the results in track order."""
+    results: list[tuple[int, int, TrackFit]] = []
+    if not tracks:
+        return results
+    nb = max(1, min(len(tracks), 4 * workers))
+    batches = [tracks[i::nb] for i in range(nb)]
+    if workers == 1:
+        for b in progress(batches, desc="fit", unit="batch", quiet=quiet):
+            results += fit_batch(b, fps, prm)
+    else:
+        _warm_up(prm)
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futs = [pool.submit(fit_batch, b, fps, prm) for b in batches]
+            for f in progress(futs, desc="fit", unit="batch", quiet=quiet):
+                results += f.result()
+    results.sort(key=lambda r: r[0])
+    return results
 
 
 def track_data(results: Iterable[tuple[int, int, TrackFit]]) -> dict[int, TrackData]:

@@ -611,6 +611,45 @@ def test_fit_rods_scales_the_noise_by_the_length_factor():
     assert math.isnan(f0.attrs["length_noise_scale"])
 
 
+def test_the_centre_noise_is_calibrated_in_the_residuals_tails():
+    """Errors common to both ends (a stereo pair off in depth for a few frames) move the centre, not the length:
+    bumps of 1.2 mm over 4 frames in y every ~37 frames, on rods whose ends carry independent AR(1) errors (the
+    length factor, about 3.1, applies). Fitted with the length factor, the bumps give about 30 false kinks on 8
+    tracks; `calibrated_params` raises y's factor from the residuals' tails (x and z stay at the length factor)
+    and leaves about one, with every true kink kept. Pure AR(1) errors keep the length factor on every axis."""
+    def bumpy(seed, amp=1.2e-3):
+        fr, p1, p2 = ends_apart_track(seed, 0.6)
+        rng = np.random.default_rng(seed + 5000)
+        b = np.zeros(len(fr))
+        for s0 in range(10, len(fr) - 10, 37):
+            if abs(s0 - 150) >= 15:
+                k = s0 + rng.integers(0, 10)
+                b[k:k + 4] += amp * rng.choice([-1, 1]) * np.array([0.5, 1, 1, 0.5])
+        off = np.column_stack([np.zeros(len(fr)), b, np.zeros(len(fr))])
+        return fr, p1 + off, p2 + off
+
+    def rods_of(rows):
+        return Table({"frame": np.concatenate([r[0] for r in rows]),
+                      "particle": np.repeat(np.arange(len(rows)), [len(r[0]) for r in rows]),
+                      "rodtype": np.ones(sum(len(r[0]) for r in rows), np.int16),
+                      "p1": np.concatenate([r[1] for r in rows]), "p2": np.concatenate([r[2] for r in rows])})
+
+    rods = rods_of([bumpy(s) for s in range(8)])
+    fit, _ = fit_rods(rods, mixture())
+    k = fit.attrs["length_noise_scale"]
+    used = fit.attrs["noise_scale_used"]
+    assert 2.5 < k < 3.5 and used[0] == used[2] == k and used[1] > 1.6 * k
+    assert fit.attrs["tail_rounds"] >= 2 and fit.attrs["tail_noise_scale"][1] == used[1]
+    tracks = fit_mod.tracks_of(rods)
+    for prm, most in ((fit_mod.params_for(tracks, FitParams())[0], None), (FitParams(noise_scale=tuple(used)), 3)):
+        kinks = [f.kink_frames for _, _, f in fit_mod.fit_batch(tracks, FPS, prm)]
+        assert all(np.any(np.abs(kf - 150.3) < 1.5) for kf in kinks)
+        n = sum(len(kf) for kf in kinks) - len(kinks)
+        assert (n >= 20) if most is None else (n <= most), n
+    plain = fit_rods(rods_of([ends_apart_track(s, 0.6) for s in range(8)]), mixture())[0]
+    assert plain.attrs["noise_scale_used"] == [plain.attrs["length_noise_scale"]] * 3
+
+
 def test_cli_fit_prints_the_noise_factor(tmp_path, capsys):
     """`rodtrack fit` (without --quiet) says the factor it measured and the scale it fitted with, and that
     --white-noise leaves it out."""

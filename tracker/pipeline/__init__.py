@@ -643,15 +643,21 @@ def _fit_on_cluster(run: _Run, params, cprm) -> dict:
     exp, rods = fitmod.read_tracked(run.out)
     # the per-track steps of tracker.fit.fit_rods, with the batches sent to the cluster
     tracks = fitmod.tracks_of(rods)
-    used, info = fitmod.params_for(tracks, params)
-    results = []
-    if tracks:
-        nb = max(1, min(len(tracks), 4 * _n_workers(run.client, run.workers)))
-        batches = [tracks[i::nb] for i in range(nb)]
-        futures = run.client.map(fitmod.fit_batch, batches, fps=float(exp.fps), prm=used, pure=False)
-        for part in run.client.gather(futures):
-            results += part
-        results.sort(key=lambda r: r[0])
+    fps = float(exp.fps)
+
+    def fit_all(some, prm):
+        results = []
+        if some:
+            nb = max(1, min(len(some), 4 * _n_workers(run.client, run.workers)))
+            batches = [some[i::nb] for i in range(nb)]
+            futures = run.client.map(fitmod.fit_batch, batches, fps=fps, prm=prm, pure=False)
+            for part in run.client.gather(futures):
+                results += part
+            results.sort(key=lambda r: r[0])
+        return results
+
+    used, info = fitmod.calibrated_params(tracks, params, fps, fit_all)
+    results = fit_all(tracks, used)
     fit, coll = fitmod.assemble(results, exp, params=used, collision_params=cprm)
     fit.attrs.update(info)
     return fitmod.write_fit(run.out, fit, coll, params, cprm, force=run.force)
