@@ -61,10 +61,12 @@ __all__ = [
     "fit_rods",
     "fit_track",
     "length_noise_scale",
+    "calibrated_params",
     "moving_average",
     "params_for",
     "read_tracked",
     "residual_noise_scale",
+    "residual_tail_scale",
     "track_data",
     "tracks_of",
     "write_fit",
@@ -101,7 +103,9 @@ _CORR_MIN_SCALE = 1.3
 _TAIL_QUANTILE = 0.95
 _TAIL_TRACKS = 48
 _TAIL_TOL = 0.03
-_TAIL_ROUNDS = 8
+_TAIL_ROUNDS = 12
+# a track with fewer rods than `min_frames` gets its line across gaps of at most this many frames only
+_SHORT_GAP = 2
 # rows with a wrong rod length (`FitParams.length_tolerance`): off by more than this many robust standard
 # deviations of the track's lengths too; tracks with fewer measured rows are not tested
 _LENGTH_SPREADS = 5.0
@@ -133,8 +137,8 @@ class FitParams:
     min_significance : float
         Smallest centre kink kept, in standard errors of its velocity change.
     min_frames : int
-        Tracks with fewer observed frames get a straight-line fit over their longest run of consecutive
-        observed frames (no ``/fit`` rows elsewhere) and no events.
+        Tracks with fewer observed frames get a straight-line fit and no events, over their longest run of
+        observed frames without a gap of more than 2 frames (no ``/fit`` rows elsewhere).
     event_axis_noise : float
         Events take the observed axis at their time when the track's axis noise (`axis_noise`) is at most
         this, rad, else the smoothed axis: 0 always smoothed, the default 1 rad practically always observed
@@ -210,7 +214,7 @@ class FitParams:
         reconstructed rods give about 3; with it the particle collision F1 goes 0.31 → 0.46 and the Haff
         times come nearer the truth. Where the factor applies, the centre's factor per axis is then calibrated
         in the tails of the fit's residuals (`calibrated_params`: errors common to both ends never show in the
-        lengths; on those drops y and z settle near 6, x near 3.3; particle F1 0.46 → 0.53). False: the noise
+        lengths; on those drops y and z settle at 5.5–6.1, x at 3.1–3.5; particle F1 0.46 → 0.50–0.53). False: the noise
         is taken as white. `fit_track` and `fit_batch` fit with the parameters they are given (the factor is a
         property of the whole drop).
     """
@@ -451,11 +455,11 @@ def fit_track(frames: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, fps: float,
             p1[spike] = p2[spike] = np.nan
     rows = np.flatnonzero(good)
     if len(rows) < prm.min_frames:
-        # too few rods for a fit: a line, over consecutive frames only (the few rows of fragments linked across
-        # a gap, mostly ghosts of wrong stereo pairs, made fast straight paths: on the full simulated drops
-        # 0.3 % of /fit's rows after 3 s with half its kinetic energy; the analysis leaves most of them out as
-        # tracks seen for 0.1 s or less)
-        starts = np.union1d(starts, rows[1:][np.diff(frames[rows]) > 1])
+        # too few rods for a fit: a line, across gaps of at most _SHORT_GAP frames only (the few rows of fragments
+        # linked across a longer gap, mostly ghosts of wrong stereo pairs, made fast straight paths: on the full
+        # simulated drops 0.3 % of /fit's rows after 3 s with half its kinetic energy; the analysis leaves most
+        # of them out as tracks seen for 0.1 s or less)
+        starts = np.union1d(starts, rows[1:][np.diff(frames[rows]) > _SHORT_GAP + 1])
     pieces = _pieces(frames, good, prm.max_gap, starts)
     if len(pieces) > 1:
         # a piece with too few frames for a fit (between two long gaps, or at a track's end) gives no
@@ -958,11 +962,13 @@ def calibrated_params(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.nd
     heavy-tailed than the lengths' (on the full simulated drops the truth's centre errors give a kink
     statistic whose 95th percentile is 3.9 / 7.4 / 7.0 times the white-noise level in x / y / z, the
     lengths' 3.6). So the tracks with the most measured frames (`_TAIL_TRACKS`) are fitted and refitted, each
-    axis's noise factor set to the larger of the length factor and `residual_tail_scale` of the previous fit,
-    until no factor moves by more than `_TAIL_TOL` (at most `_TAIL_ROUNDS` refits). On seed 0 the factors settle
-    at 3.5 / 6.0 / 6.1 after 7 refits (the fits of those tracks that are left have lighter tails than the
-    truth's errors over every row), and the Haff times' errors fall from +23 / +20 % to +14 / +15 % with
-    particle collision F1 0.46 → 0.53 (docs/trajectories.md).
+    axis's noise scale set to `params.noise_scale` times the larger of the length factor and
+    `residual_tail_scale` of the previous fit, until no scale moves by more than `_TAIL_TOL` (at most
+    `_TAIL_ROUNDS` refits; ``tail_converged`` says whether it settled). The feedback is positive (fewer false
+    kinks leave heavier tails in the residuals) and settles because the errors' tails are finite. On the full
+    simulated drop of seed 0 the factors settle at 3.5 / 6.0 / 6.1 after 7 refits (the rows those tracks keep
+    have lighter tails than the truth's errors over every row), and the Haff times' errors fall from
+    +23 / +20 % to +14 / +15 % with particle collision F1 0.46 → 0.53 (docs/trajectories.md).
 
     Parameters
     ----------
@@ -977,10 +983,11 @@ def calibrated_params(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.nd
     -------
     FitParams, dict
         As `params_for`, the ``noise_scale_used`` calibrated, with ``tail_noise_scale`` (the residuals' tail
-        scale of the last fit, per axis; NaN when not calibrated) and ``tail_rounds`` (fits of the calibration).
+        scale of the last fit, per axis; NaN when not calibrated), ``tail_rounds`` (fits of the calibration) and
+        ``tail_converged``.
     """
     prm, info = params_for(tracks, params)
-    info.update(tail_noise_scale=[math.nan] * 3, tail_rounds=0)
+    info.update(tail_noise_scale=[math.nan] * 3, tail_rounds=0, tail_converged=False)
     if not info["noise_factor_applied"]:
         return prm, info
     factor = info["length_noise_scale"]
@@ -989,17 +996,17 @@ def calibrated_params(tracks: list[tuple[int, int, np.ndarray, np.ndarray, np.nd
     counts = [int(_measured(a, b).sum()) for _, _, _, a, b in tracks]
     sub = [tracks[i] for i in sorted(np.argsort(counts, kind="stable")[::-1][:_TAIL_TRACKS])]
     tail = np.full(3, np.nan)
-    rounds = 0
+    rounds, converged = 0, False
     for rounds in range(1, _TAIL_ROUNDS + 1):
         tail = residual_tail_scale(fit_all(sub, replace(prm, noise_scale=tuple(float(x) for x in used))), used)
         new = base * np.fmax(factor, tail)
-        moved = float(np.max(np.abs(new / used - 1.0)))
+        converged = bool(np.max(np.abs(new / used - 1.0)) < _TAIL_TOL)
         used = new
-        if moved < _TAIL_TOL:
+        if converged:
             break
     prm = replace(prm, noise_scale=tuple(float(x) for x in used))
     info.update(noise_scale_used=[float(x) for x in used], tail_noise_scale=[float(x) for x in tail],
-                tail_rounds=rounds)
+                tail_rounds=rounds, tail_converged=converged)
     return prm, info
 
 
@@ -1177,7 +1184,8 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     fit : Table
         ``/fit`` rows for every frame of every track from its first measured rod to its last, except on the
         frames its fit has no piece for (`TrackFit.center`), sorted by particle, frame; attrs
-        ``residual_noise_scale`` and those of `params_for` (the noise factor from the rod lengths).
+        ``residual_noise_scale`` and those of `calibrated_params` (the noise factor from the rod lengths, the
+        centre's calibrated in the residuals' tails).
     collisions : Table
         ``/collisions``.
     """

@@ -166,16 +166,19 @@ def test_short_tracks_get_a_line_and_no_events():
 
 
 def test_a_short_track_is_not_bridged_across_a_gap():
-    """A fragment of two rows linked across 7 missing frames to three rows 70 mm away (ghosts of wrong stereo
+    """A fragment of two rows linked across 5 missing frames to three rows 70 mm away (ghosts of wrong stereo
     pairs in the full simulated drop): fewer rods than `min_frames`, so the line is fitted over the longest run
-    of consecutive frames only; the other rows get no velocity. Fitted whole (`min_frames` 5), the track runs
-    across the gap at about 1 m/s."""
+    without a gap of more than 2 frames only, and the other rows get no velocity. Fitted whole (`min_frames`
+    5), the track runs across the gap at about 1 m/s. Gaps of one frame are bridged."""
     frames, p1, p2, vel, _ = rotating_rod(n=10, noise=0.0)
     keep = np.isin(frames, [0, 1, 7, 8, 9])
     off = np.where((frames >= 7)[:, None], np.array([-0.07, 0.0, 0.0]), 0.0)
     f = fit_track(frames[keep], (p1 + off)[keep], (p2 + off)[keep], fps=FPS)
     assert f.frames[np.isfinite(f.velocity[:, 0])].tolist() == [7, 8, 9]
     np.testing.assert_allclose(f.velocity, vel[7:], atol=1e-12)
+    every_other = np.arange(0, 10, 2)
+    g = fit_track(frames[every_other], p1[every_other], p2[every_other], fps=FPS)
+    np.testing.assert_allclose(g.velocity, vel[:9], atol=1e-12)
     whole = fit_track(frames[keep], (p1 + off)[keep], (p2 + off)[keep], fps=FPS, params=FitParams(min_frames=5))
     assert np.all(np.isfinite(whole.velocity)) and np.max(np.linalg.norm(whole.velocity, axis=1)) > 0.5
 
@@ -237,11 +240,11 @@ def test_a_spike_is_left_out_of_the_fit():
 
 
 def test_an_axis_spike_is_left_out_of_the_fit():
-    """Frames 100–101 of a rod turning at 8 rad/s have their axis 70° off (frames 120–122: nearly square to it), at the right centre and length (the
-    full simulated drop's rods with an end found wrong): unchecked, the ω fit follows the turn out and back,
-    off by twice the rod's rate for six frames (on the full drop plateaus of 12 frames at 6 times the rod's rate
-    doubled the thick rods' rotational energy over a quarter second). The jump test on the axes leaves the two
-    frames out and ω is right everywhere.
+    """Frames 100–101 of a rod turning at 8 rad/s have their axis 70° off (frames 120–122: nearly square to
+    it), at the right centre and length (the full simulated drop's rods with an end found wrong): unchecked,
+    the ω fit follows the turn out and back, off by twice the rod's rate for six frames (on the full drop
+    plateaus of 12 frames at 6 times the rod's rate doubled the thick rods' rotational energy over a quarter
+    second). The jump test on the axes leaves those frames out and ω is right everywhere.
     A fast rod (60 rad/s, 0.6 rad a frame) loses no frame to it."""
     frames, p1, p2, _, w_true = rotating_rod(n=200, w=8.0, seed=4)
     c, half = (p1 + p2) / 2, (p2 - p1) / 2
@@ -639,7 +642,8 @@ def test_the_centre_noise_is_calibrated_in_the_residuals_tails():
     k = fit.attrs["length_noise_scale"]
     used = fit.attrs["noise_scale_used"]
     assert 2.5 < k < 3.5 and used[0] == used[2] == k and used[1] > 1.6 * k
-    assert fit.attrs["tail_rounds"] >= 2 and fit.attrs["tail_noise_scale"][1] == used[1]
+    assert 2 <= fit.attrs["tail_rounds"] < fit_mod._TAIL_ROUNDS and fit.attrs["tail_converged"]
+    assert fit.attrs["tail_noise_scale"][1] > 1.6 * k
     tracks = fit_mod.tracks_of(rods)
     for prm, most in ((fit_mod.params_for(tracks, FitParams())[0], None), (FitParams(noise_scale=tuple(used)), 3)):
         kinks = [f.kink_frames for _, _, f in fit_mod.fit_batch(tracks, FPS, prm)]
