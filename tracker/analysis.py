@@ -1310,9 +1310,12 @@ def analyze_file(path, *, truth: bool = False, t_min: float = T_MIN, t_max: floa
         ana = analyze(exp, st, events, source="fit", spin_known=False, t_min=t_min, t_max=t_max, n_boot=n_boot,
                       seed=seed, bin_width=bin_width)
         if fit.attrs.get("noise_factor_applied") is True:
+            used = fit.attrs.get("noise_scale_used")
+            centre = (f"; the centres' calibrated in the residuals' tails: × {' / '.join(f'{x:.2f}' for x in used)}"
+                      " (x / y / z)" if fit.attrs.get("tail_rounds", 0) and used is not None else "")
             ana.notes.append(f"the fit took the measurement errors as persisting over frames: noise level × "
-                             f"{fit.attrs['length_noise_scale']:.2f}, the factor measured on the rod lengths "
-                             "(`rodtrack fit --white-noise` takes them as white)")
+                             f"{fit.attrs['length_noise_scale']:.2f}, the factor measured on the rod lengths"
+                             f"{centre} (`rodtrack fit --white-noise` takes them as white)")
         if len(short):
             ana.notes.append(f"{len(short)} tracks seen for {min_track_time:g} s or less ({int(gone.sum())} rows) were "
                              "left out (min_track_time)")

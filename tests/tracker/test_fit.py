@@ -11,6 +11,7 @@ import pytest
 
 from tracker import fit as fit_mod
 from tracker import store
+from tracker.analysis import analyze_file
 from tracker.cli import main
 from tracker.config import mixture
 from tracker.fit import FitError, FitParams, angular_velocity, fit_file, fit_rods, fit_track, moving_average
@@ -614,7 +615,7 @@ def test_fit_rods_scales_the_noise_by_the_length_factor():
     assert math.isnan(f0.attrs["length_noise_scale"])
 
 
-def test_the_centre_noise_is_calibrated_in_the_residuals_tails():
+def test_the_centre_noise_is_calibrated_in_the_residuals_tails(tmp_path):
     """Errors common to both ends (a stereo pair off in depth for a few frames) move the centre, not the length:
     bumps of 1.2 mm over 4 frames in y every ~37 frames, on rods whose ends carry independent AR(1) errors (the
     length factor, about 3.1, applies). Fitted with the length factor, the bumps give about 30 false kinks on 8
@@ -652,6 +653,16 @@ def test_the_centre_noise_is_calibrated_in_the_residuals_tails():
         assert (n >= 20) if most is None else (n <= most), n
     plain = fit_rods(rods_of([ends_apart_track(s, 0.6) for s in range(8)]), mixture())[0]
     assert plain.attrs["noise_scale_used"] == [plain.attrs["length_noise_scale"]] * 3
+    # the analysis says what the centres were fitted with
+    n = len(rods)
+    rods["color"] = np.zeros(n, np.int16)
+    rods["reproj_err"] = np.zeros(n, np.float32)
+    rods["det"] = -np.ones((n, 2), np.int32)
+    path = tmp_path / "exp.h5"
+    store.create(path, mixture(), tables={"rods": rods})
+    fit_file(path)
+    notes = analyze_file(path, n_boot=0).notes
+    assert any(f"calibrated in the residuals' tails: × {k:.2f} / {used[1]:.2f} / {k:.2f}" in t for t in notes), notes
 
 
 def test_cli_fit_prints_the_noise_factor(tmp_path, capsys):
