@@ -56,12 +56,12 @@ __all__ = [
     "angular_velocity",
     "assemble",
     "axis_noise",
+    "calibrated_params",
     "fit_batch",
     "fit_file",
     "fit_rods",
     "fit_track",
     "length_noise_scale",
-    "calibrated_params",
     "moving_average",
     "params_for",
     "read_tracked",
@@ -479,13 +479,17 @@ def _measured(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
             np.linalg.norm(p2 - p1, axis=1) > 0)
 
 
-def _continuous_axes(p1: np.ndarray, p2: np.ndarray, good: np.ndarray) -> np.ndarray:
-    """Unit axes (p2 − p1)/|p2 − p1| on the `good` rows (NaN elsewhere), the sign kept continuous along them
-    (u · u_prev > 0).
-    """
+def _unit_axes(p1: np.ndarray, p2: np.ndarray, good: np.ndarray) -> np.ndarray:
+    """Unit axes (p2 − p1)/|p2 − p1| on the `good` rows, NaN elsewhere."""
     u = np.full(p1.shape, np.nan)
     d = p2[good] - p1[good]
     u[good] = d / np.linalg.norm(d, axis=1)[:, None]
+    return u
+
+
+def _continuous_axes(p1: np.ndarray, p2: np.ndarray, good: np.ndarray) -> np.ndarray:
+    """`_unit_axes` with the sign kept continuous along the `good` rows (u · u_prev > 0)."""
+    u = _unit_axes(p1, p2, good)
     prev = None
     for t in np.flatnonzero(good):
         if prev is not None and np.dot(u[t], prev) < 0:
@@ -499,9 +503,7 @@ def _axis_products(p1: np.ndarray, p2: np.ndarray, good: np.ndarray) -> np.ndarr
     on the sign of u, and ‖u uᵀ − v vᵀ‖ = √2 sin θ for axes θ apart, so that an axis off by nearly 90° for a
     few frames comes back to where it was (the sign-continuous axes would come back reversed).
     """
-    u = np.full(p1.shape, np.nan)
-    d = p2[good] - p1[good]
-    u[good] = d / np.linalg.norm(d, axis=1)[:, None]
+    u = _unit_axes(p1, p2, good)
     return (u[:, :, None] * u[:, None, :]).reshape(len(u), 9)
 
 
