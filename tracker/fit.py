@@ -67,6 +67,7 @@ __all__ = [
     "read_tracked",
     "residual_noise_scale",
     "residual_tail_scale",
+    "track_batches",
     "track_data",
     "tracks_of",
     "write_fit",
@@ -1203,13 +1204,20 @@ def fit_rods(rods: Table, experiment: Experiment, *, params: FitParams | None = 
     return fit, coll
 
 
+def track_batches(tracks: list, workers: int) -> list[list]:
+    """The tracks dealt round robin into 4 × `workers` batches for `fit_batch` (fewer when there are fewer
+    tracks): the stage's batches, in processes or on a cluster.
+    """
+    nb = max(1, min(len(tracks), 4 * workers))
+    return [tracks[i::nb] for i in range(nb)]
+
+
 def _fit_tracks(tracks: list, fps: float, prm: FitParams, workers: int, quiet: bool) -> list:
     """`fit_batch` over the tracks in batches, in `workers` processes; the results in track order."""
     results: list[tuple[int, int, TrackFit]] = []
     if not tracks:
         return results
-    nb = max(1, min(len(tracks), 4 * workers))
-    batches = [tracks[i::nb] for i in range(nb)]
+    batches = track_batches(tracks, workers)
     if workers == 1:
         for b in progress(batches, desc="fit", unit="batch", quiet=quiet):
             results += fit_batch(b, fps, prm)

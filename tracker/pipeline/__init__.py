@@ -648,8 +648,7 @@ def _fit_on_cluster(run: _Run, params, cprm) -> dict:
     def fit_all(some, prm):
         results = []
         if some:
-            nb = max(1, min(len(some), 4 * _n_workers(run.client, run.workers)))
-            batches = [some[i::nb] for i in range(nb)]
+            batches = fitmod.track_batches(some, _n_workers(run.client, run.workers))
             futures = run.client.map(fitmod.fit_batch, batches, fps=fps, prm=prm, pure=False)
             for part in run.client.gather(futures):
                 results += part
