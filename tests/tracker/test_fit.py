@@ -531,6 +531,14 @@ def ends_apart_track(seed, rho, n=300, sigma=2e-4, drop=0.0):
     return frames[keep], p1[keep], p2[keep]
 
 
+def tracks_table(rows):
+    """A /rods table of (frames, p1, p2) tracks, particle ids 0, 1, ..., rod type 1."""
+    return Table({"frame": np.concatenate([r[0] for r in rows]),
+                  "particle": np.repeat(np.arange(len(rows)), [len(r[0]) for r in rows]),
+                  "rodtype": np.ones(sum(len(r[0]) for r in rows), np.int16),
+                  "p1": np.concatenate([r[1] for r in rows]), "p2": np.concatenate([r[2] for r in rows])})
+
+
 def ar1_length_scale(rho, window=12):
     """`length_noise_scale` of AR(1) errors of lag-1 correlation rho: the kink statistic's standard deviation
     (disjoint half-windows, no frame missing) in units of white noise at the second-difference level."""
@@ -587,11 +595,7 @@ def test_fit_rods_scales_the_noise_by_the_length_factor():
     lengths: one kink each instead of tens; white errors keep scale 1 (the fit is the one with
     correlated_noise off), and so do the DEM tests (test_fit_dem.py)."""
     def rods_of(rho):
-        rows = [ends_apart_track(s, rho) for s in range(8)]
-        return Table({"frame": np.concatenate([r[0] for r in rows]),
-                      "particle": np.repeat(np.arange(8), [len(r[0]) for r in rows]),
-                      "rodtype": np.ones(sum(len(r[0]) for r in rows), np.int16),
-                      "p1": np.concatenate([r[1] for r in rows]), "p2": np.concatenate([r[2] for r in rows])})
+        return tracks_table([ends_apart_track(s, rho) for s in range(8)])
 
     rods = rods_of(0.6)
     fit, _ = fit_rods(rods, mixture())
@@ -632,13 +636,7 @@ def test_the_centre_noise_is_calibrated_in_the_residuals_tails(tmp_path):
         off = np.column_stack([np.zeros(len(fr)), b, np.zeros(len(fr))])
         return fr, p1 + off, p2 + off
 
-    def rods_of(rows):
-        return Table({"frame": np.concatenate([r[0] for r in rows]),
-                      "particle": np.repeat(np.arange(len(rows)), [len(r[0]) for r in rows]),
-                      "rodtype": np.ones(sum(len(r[0]) for r in rows), np.int16),
-                      "p1": np.concatenate([r[1] for r in rows]), "p2": np.concatenate([r[2] for r in rows])})
-
-    rods = rods_of([bumpy(s) for s in range(8)])
+    rods = tracks_table([bumpy(s) for s in range(8)])
     fit, _ = fit_rods(rods, mixture())
     k = fit.attrs["length_noise_scale"]
     used = fit.attrs["noise_scale_used"]
@@ -651,7 +649,7 @@ def test_the_centre_noise_is_calibrated_in_the_residuals_tails(tmp_path):
         assert all(np.any(np.abs(kf - 150.3) < 1.5) for kf in kinks)
         n = sum(len(kf) for kf in kinks) - len(kinks)
         assert (n >= 20) if most is None else (n <= most), n
-    plain = fit_rods(rods_of([ends_apart_track(s, 0.6) for s in range(8)]), mixture())[0]
+    plain = fit_rods(tracks_table([ends_apart_track(s, 0.6) for s in range(8)]), mixture())[0]
     assert plain.attrs["noise_scale_used"] == [plain.attrs["length_noise_scale"]] * 3
     # the analysis says what the centres were fitted with
     n = len(rods)
